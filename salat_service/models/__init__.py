@@ -1,0 +1,15 @@
+"""Skill models: the `SkillModel` contract and its kinds (TP-GMM, αTP-GMM, SALiT, SALaT)."""
+
+from .base import FORMAT_VERSION, Generation, Progress, SkillModel
+from .registry import MODEL_KINDS, load_model, make_model, model_class
+
+__all__ = [
+    "FORMAT_VERSION",
+    "MODEL_KINDS",
+    "Generation",
+    "Progress",
+    "SkillModel",
+    "load_model",
+    "make_model",
+    "model_class",
+]

@@ -1,0 +1,328 @@
+"""The `SkillModel` contract every model kind implements, and its file format.
+
+A model learns from demonstrations given in global coordinates together with the frames
+they were shown for, and generates trajectories for new frames:
+
+    model = make_model("salat", seed=0).fit(trajectories, A, b)
+    out = model.generate(A_new, b_new)          # mean trajectory per query
+    out.trajectories                            # (M, T, D) [unit]
+
+Subclasses implement `_fit`, `_generate` (and `_sample` where they have a distribution)
+and the state hooks `_state`, `_arrays`, `_set_state`;
+this base class owns validation, resampling to a requested T, and save/load.
+
+File format (version 1): a safetensors file whose tensors are the learned arrays and
+whose metadata holds `format`, `version`, `kind`, the JSON `config` and JSON `state`
+(scalars and shapes). Loading never unpickles anything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+
+from ..demos import resample
+from ..errors import InputError, ModelFormatError, NotFittedError
+from ..frames import check_frames, to_local
+
+__all__ = ["FORMAT_VERSION", "Generation", "Progress", "SkillModel"]
+
+FORMAT_NAME = "salat-model"
+FORMAT_VERSION = 1
+
+M = TypeVar("M", bound="SkillModel")
+
+
+@dataclass(frozen=True)
+class Progress:
+    """One progress event of a training run.
+
+    Attributes:
+        stage: What is being trained, e.g. `"em"`, `"flow[1]"`, `"attention"`.
+        step: Steps done in this stage.
+        total: Steps planned in this stage (an upper bound when stopping early).
+        loss: Current loss, if the stage has one.
+    """
+
+    stage: str
+    step: int
+    total: int
+    loss: float | None = None
+
+
+ProgressCallback = Callable[[Progress], None]
+
+
+@dataclass(frozen=True)
+class Generation:
+    """What a model generates for M queries.
+
+    Attributes:
+        trajectories: `(M, T, D)` [unit], or `(M, S, T, D)` for S latent samples.
+        attention: `(M, T, K)` (or `(M, S, T, K)`) frame weights, for models that have them.
+        per_frame: `(M, K, T, D)` (or `(M, S, K, T, D)`) each frame's own trajectory in
+            global coordinates, for models that have them.
+    """
+
+    trajectories: np.ndarray
+    attention: np.ndarray | None = None
+    per_frame: np.ndarray | None = None
+
+
+def _check_trajectories(trajectories: Any) -> np.ndarray:
+    x = np.asarray(trajectories, dtype=float)
+    if x.ndim != 3 or x.shape[1] < 2:
+        raise InputError(f"trajectories must have shape (N, T >= 2, D), got {x.shape}")
+    bad = np.argwhere(~np.isfinite(x))
+    if len(bad):
+        n, t, _ = bad[0]
+        raise InputError(f"demonstration {n} has a NaN or infinite value at step {t}")
+    return x
+
+
+class SkillModel(ABC):
+    """Base class of every model kind.
+
+    Learned state (after `fit` or `load`): `n_frames_` (K), `dim_` (D), `n_steps_` (T).
+
+    Args:
+        config: The kind's configuration dataclass; `None` means its defaults.
+        **overrides: Fields of the configuration to override.
+    """
+
+    kind: ClassVar[str]
+    config_class: ClassVar[type]
+
+    def __init__(self, config: Any = None, **overrides: Any) -> None:
+        if config is None:
+            config = self.config_class()
+        if overrides:
+            config = dataclasses.replace(config, **overrides)
+        self.config = config
+        self.n_frames_: int | None = None
+        self.dim_: int | None = None
+        self.n_steps_: int | None = None
+
+    # ------------------------------------------------------------------ contract
+    def fit(
+        self: M,
+        trajectories: Any,
+        A: Any,
+        b: Any,
+        *,
+        progress: ProgressCallback | None = None,
+    ) -> M:
+        """Learn from demonstrations.
+
+        Args:
+            trajectories: `(N, T, D)` demonstrations in global coordinates [unit],
+                equally spaced in time.
+            A: `(N, K, D, D)` frame rotations each demonstration was shown for.
+            b: `(N, K, D)` frame origins [unit].
+            progress: Called with `Progress` events during training.
+
+        Returns:
+            `self`, fitted.
+        """
+        x = _check_trajectories(trajectories)
+        A = np.asarray(A, dtype=float)
+        b = np.asarray(b, dtype=float)
+        check_frames(A, b, dim=x.shape[2])
+        if len(A) != len(x):
+            raise InputError(f"{len(x)} demonstrations but frames for {len(A)}")
+        self.n_frames_, self.dim_, self.n_steps_ = A.shape[1], x.shape[2], x.shape[1]
+        self._fit(x, to_local(x, A, b), A, b, progress or (lambda _: None))
+        return self
+
+    def generate(self, A: Any, b: Any, *, n_steps: int | None = None) -> Generation:
+        """Generate the model's mean trajectory for each query.
+
+        Args:
+            A: `(M, K, D, D)` frame rotations of the queries.
+            b: `(M, K, D)` frame origins [unit].
+            n_steps: Points per trajectory; default the training T.
+
+        Returns:
+            A `Generation` with `trajectories (M, n_steps, D)`.
+        """
+        A, b = self._check_query(A, b)
+        return self._resampled(self._generate(A, b), n_steps)
+
+    def sample(
+        self, A: Any, b: Any, n_samples: int, *, seed: int = 0, n_steps: int | None = None
+    ) -> Generation:
+        """Generate `n_samples` trajectories per query from the model's distribution.
+
+        Args:
+            A: `(M, K, D, D)` frame rotations.
+            b: `(M, K, D)` frame origins [unit].
+            n_samples: S, samples per query.
+            seed: Seed of the random draw; equal seeds give equal samples.
+            n_steps: Points per trajectory; default the training T.
+
+        Returns:
+            A `Generation` with `trajectories (M, S, n_steps, D)`.
+        """
+        if not isinstance(n_samples, int | np.integer) or n_samples < 1:
+            raise InputError(f"n_samples must be a positive integer, got {n_samples!r}")
+        A, b = self._check_query(A, b)
+        return self._resampled(self._sample(A, b, int(n_samples), seed), n_steps)
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the fitted model to `path` atomically (a `.safetensors` file)."""
+        self._require_fitted()
+        from safetensors.numpy import save_file
+
+        state = {"n_frames": self.n_frames_, "dim": self.dim_, "n_steps": self.n_steps_}
+        state.update(self._state())
+        meta = {
+            "format": FORMAT_NAME,
+            "version": str(FORMAT_VERSION),
+            "kind": self.kind,
+            "config": json.dumps(dataclasses.asdict(self.config)),
+            "state": json.dumps(state),
+        }
+        arrays = {k: np.ascontiguousarray(v) for k, v in self._arrays().items()}
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        os.close(fd)
+        try:
+            save_file(arrays, tmp, metadata=meta)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    @classmethod
+    def load(cls: type[M], path: str | os.PathLike[str]) -> M:
+        """Read a model written by `save`; the file's kind must be this class's kind.
+
+        Use `salat_service.models.load_model` to load a file of any kind.
+        """
+        kind, config, state, arrays = read_model_file(path)
+        if kind != cls.kind:
+            raise ModelFormatError(f"{path}: holds a {kind!r} model, not {cls.kind!r}")
+        return cls._from_parts(config, state, arrays, path)
+
+    @classmethod
+    def _from_parts(
+        cls: type[M], config: dict, state: dict, arrays: dict[str, np.ndarray], path: Any
+    ) -> M:
+        try:
+            model = cls(cls.config_class(**config))
+            model.n_frames_ = int(state.pop("n_frames"))
+            model.dim_ = int(state.pop("dim"))
+            model.n_steps_ = int(state.pop("n_steps"))
+            model._set_state(state, arrays)
+        except (TypeError, KeyError, ValueError) as exc:
+            raise ModelFormatError(f"{path}: inconsistent {cls.kind} model file ({exc})") from exc
+        return model
+
+    # ------------------------------------------------------------------ hooks
+    @abstractmethod
+    def _fit(
+        self,
+        trajectories: np.ndarray,
+        local: np.ndarray,
+        A: np.ndarray,
+        b: np.ndarray,
+        progress: ProgressCallback,
+    ) -> None:
+        """Learn; `trajectories (N, T, D)` global, `local (N, K, T, D)` per frame."""
+
+    @abstractmethod
+    def _generate(self, A: np.ndarray, b: np.ndarray) -> Generation:
+        """Mean generation at the training T for validated frames."""
+
+    def _sample(self, A: np.ndarray, b: np.ndarray, n_samples: int, seed: int) -> Generation:
+        """Sampled generation at the training T; kinds without a distribution refuse."""
+        raise InputError(f"{self.kind} models generate the mean only; use generate()")
+
+    def _state(self) -> dict[str, Any]:
+        """JSON-serialisable learned scalars beyond K, D, T."""
+        return {}
+
+    @abstractmethod
+    def _arrays(self) -> dict[str, np.ndarray]:
+        """Learned arrays by name."""
+
+    @abstractmethod
+    def _set_state(self, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        """Restore what `_state` and `_arrays` returned."""
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def is_fitted(self) -> bool:
+        """Whether the model has learned state."""
+        return self.n_frames_ is not None
+
+    def _require_fitted(self) -> None:
+        if not self.is_fitted:
+            raise NotFittedError(f"this {self.kind} model is not fitted; call fit() or load()")
+
+    def _check_query(self, A: Any, b: Any) -> tuple[np.ndarray, np.ndarray]:
+        self._require_fitted()
+        A = np.asarray(A, dtype=float)
+        b = np.asarray(b, dtype=float)
+        check_frames(A, b, n_frames=self.n_frames_, dim=self.dim_)
+        return A, b
+
+    def _resampled(self, gen: Generation, n_steps: int | None) -> Generation:
+        if n_steps is None or n_steps == self.n_steps_:
+            return gen
+        if not isinstance(n_steps, int | np.integer) or not 2 <= n_steps <= 100_000:
+            raise InputError(f"n_steps must be an integer in [2, 100000], got {n_steps!r}")
+
+        def along_time(x: np.ndarray | None) -> np.ndarray | None:
+            return None if x is None else resample(x, int(n_steps))
+
+        return Generation(
+            along_time(gen.trajectories), along_time(gen.attention), along_time(gen.per_frame)
+        )
+
+
+def read_model_file(
+    path: str | os.PathLike[str],
+) -> tuple[str, dict[str, Any], dict[str, Any], dict[str, np.ndarray]]:
+    """Read a model file's kind, config, state and arrays, validating the format.
+
+    Raises:
+        ModelFormatError: Missing, truncated, foreign or future-version file.
+    """
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFormatError(f"{path}: no such model file")
+    try:
+        with safe_open(str(path), framework="np") as f:
+            meta = f.metadata() or {}
+            arrays = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open API)
+    except Exception as exc:  # safetensors raises its own untyped errors on bad bytes
+        raise ModelFormatError(f"{path}: not a readable model file ({exc})") from exc
+    if meta.get("format") != FORMAT_NAME:
+        raise ModelFormatError(f"{path}: not a {FORMAT_NAME} file (format={meta.get('format')!r})")
+    try:
+        version = int(meta.get("version", ""))
+    except ValueError:
+        raise ModelFormatError(f"{path}: bad format version {meta.get('version')!r}") from None
+    if version > FORMAT_VERSION:
+        raise ModelFormatError(
+            f"{path}: format version {version} is newer than this software reads "
+            f"({FORMAT_VERSION}); upgrade salat-service"
+        )
+    try:
+        config, state = json.loads(meta["config"]), json.loads(meta["state"])
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise ModelFormatError(f"{path}: damaged metadata ({exc})") from exc
+    return meta.get("kind", ""), config, state, arrays

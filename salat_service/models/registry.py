@@ -1,0 +1,47 @@
+"""Model kinds by name: make one, or load a file of any kind."""
+
+from __future__ import annotations
+
+import importlib
+import os
+from typing import Any
+
+from ..errors import ConfigError, choices
+from .base import SkillModel, read_model_file
+
+__all__ = ["MODEL_KINDS", "load_model", "make_model", "model_class"]
+
+# Imported on first use, so that a process that serves TP-GMM skills never imports torch.
+MODEL_KINDS: dict[str, str] = {
+    "tpgmm": "salat_service.models.tpgmm:TPGMM",
+    "alpha_tpgmm": "salat_service.models.alpha_tpgmm:AlphaTPGMM",
+    "salit": "salat_service.models.salat:SALiT",
+    "salat": "salat_service.models.salat:SALaT",
+}
+
+
+def model_class(kind: str) -> type[SkillModel]:
+    """The class of a model kind.
+
+    Raises:
+        ConfigError: Unknown kind; the message lists the valid ones.
+    """
+    if kind not in MODEL_KINDS:
+        raise ConfigError(f"unknown model kind {kind!r}; valid kinds: {choices(MODEL_KINDS)}")
+    module, name = MODEL_KINDS[kind].split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def make_model(kind: str, config: Any = None, **overrides: Any) -> SkillModel:
+    """A new, unfitted model of `kind` with its config (defaults if `None`) and overrides."""
+    cls = model_class(kind)
+    try:
+        return cls(config, **overrides)
+    except TypeError as exc:
+        raise ConfigError(f"bad settings for a {kind} model: {exc}") from exc
+
+
+def load_model(path: str | os.PathLike[str]) -> SkillModel:
+    """Load a model file of any kind."""
+    kind, config, state, arrays = read_model_file(path)
+    return model_class(kind)._from_parts(config, state, arrays, path)
