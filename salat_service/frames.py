@@ -121,7 +121,9 @@ def check_frames(A: Any, b: Any, n_frames: int | None = None, dim: int | None = 
     bad = np.argwhere(np.abs(det) < _MIN_ABS_DET)
     if len(bad):
         n, kk = bad[0]
-        raise FrameError(f"frame {kk} of query {n} has a singular rotation (det = {det[n, kk]:.3g})")
+        raise FrameError(
+            f"frame {kk} of query {n} has a singular rotation (det = {det[n, kk]:.3g})"
+        )
     gram = np.swapaxes(A_np, -1, -2) @ A_np
     err = np.abs(gram - np.eye(d)).max(axis=(-1, -2))
     bad = np.argwhere(err > _ORTHO_TOL)

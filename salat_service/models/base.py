@@ -307,7 +307,7 @@ def read_model_file(
     try:
         with safe_open(str(path), framework="np") as f:
             meta = f.metadata() or {}
-            arrays = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open API)
+            arrays = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as exc:  # safetensors raises its own untyped errors on bad bytes
         raise ModelFormatError(f"{path}: not a readable model file ({exc})") from exc
     if meta.get("format") != FORMAT_NAME:
