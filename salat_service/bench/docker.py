@@ -75,6 +75,16 @@ def _strictly_inside(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     Returns:
         `(...)` booleans.
     """
+    lo, hi = polygon.min(axis=0), polygon.max(axis=0)
+    # Only points strictly inside the bounding box can be strictly inside the polygon.
+    box = ((points > lo) & (points < hi)).all(axis=-1)
+    result = np.zeros(points.shape[:-1], bool)
+    result[box] = _strictly_inside_polygon(points[box], polygon)
+    return result
+
+
+def _strictly_inside_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """`_strictly_inside` for `(P, 2)` points without the bounding-box filter."""
     x, y = points[..., 0, None], points[..., 1, None]
     x0, y0 = polygon[:, 0], polygon[:, 1]
     x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
