@@ -1,0 +1,511 @@
+"""The skill library: specs, versioned trained models in the data folder, training, swap.
+
+Layout of the data folder (`--data-dir`, default `$SALAT_HOME` or `./.salat/`):
+
+    <data>/models/<skill>/v000001.safetensors   a trained model (SkillModel file format)
+    <data>/models/<skill>/v000001.json          its metadata (demos, source, hash, time)
+    <data>/models/<skill>/current               the current version number
+
+Every file is written to a temporary name and renamed, so a crash leaves either the old
+or the new state. In memory each skill's current `ModelVersion` is one reference that
+`activate` replaces: a query takes that reference once (`current`) and finishes on it
+even if a new version is swapped in meanwhile.
+
+Training is the plain function `train_skill(spec, demos)`, with no library or threads in
+it, so that a spawned process can run it; `SkillLibrary.train` wraps it with progress
+reporting and stores the result.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .demos import Demonstration, stack_demos
+from .errors import ConfigError, DatasetError, SalatError, choices
+from .models import Progress, SkillModel, load_model, make_model
+from .skills import SkillSpec
+
+__all__ = [
+    "DATA_ENV",
+    "ModelVersion",
+    "NotTrainedError",
+    "SkillLibrary",
+    "TrainingCancelled",
+    "TrainingStatus",
+    "UnknownSkillError",
+    "default_data_dir",
+    "train_skill",
+    "training_demos",
+]
+
+DATA_ENV = "SALAT_HOME"
+_MODEL_SUFFIX = ".safetensors"
+_CURRENT = "current"
+
+
+class UnknownSkillError(SalatError, KeyError):
+    """No skill of that name; the message lists the skills there are."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+class NotTrainedError(SalatError, RuntimeError):
+    """A skill has no model version yet.
+
+    Attributes:
+        status: The skill's `TrainingStatus` (stage and progress when training).
+    """
+
+    def __init__(self, message: str, status: TrainingStatus) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+class TrainingCancelled(SalatError, RuntimeError):
+    """A training run was stopped (the library is closing)."""
+
+
+def default_data_dir() -> Path:
+    """`$SALAT_HOME` if set, else `./.salat/`."""
+    return Path(os.environ.get(DATA_ENV) or ".salat")
+
+
+@dataclass(frozen=True)
+class ModelVersion:
+    """One trained, loaded version of a skill's model.
+
+    Attributes:
+        skill: Skill name.
+        version: Version number, from 1, increasing.
+        model: The fitted model.
+        meta: Its metadata: `kind`, `created` (UNIX time [s]), `sha256` of the model file,
+            `n_demos`, `source`, `train_seconds`, and whatever the trainer added.
+    """
+
+    skill: str
+    version: int
+    model: SkillModel
+    meta: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class TrainingStatus:
+    """What a skill's training is doing.
+
+    Attributes:
+        state: `idle`, `queued`, `training` or `failed`.
+        stage: Current training stage (e.g. `"em[C=4]"`, `"flow[1]"`, `"attention"`).
+        step: Steps done in the stage.
+        total: Steps planned in the stage.
+        loss: Latest loss, if any.
+        started: When training started, UNIX time [s].
+        error: Why it failed.
+    """
+
+    state: str = "idle"
+    stage: str = ""
+    step: int = 0
+    total: int = 0
+    loss: float | None = None
+    started: float | None = None
+    error: str = ""
+
+    @property
+    def fraction(self) -> float:
+        """Progress of the current stage, 0..1."""
+        return min(1.0, self.step / self.total) if self.total else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """As plain values (for `not_trained` answers and `info`)."""
+        out: dict[str, Any] = {
+            "state": self.state,
+            "stage": self.stage,
+            "step": self.step,
+            "total": self.total,
+            "fraction": round(self.fraction, 4),
+        }
+        if self.loss is not None and np.isfinite(self.loss):
+            out["loss"] = float(self.loss)
+        if self.started is not None:
+            out["elapsed_s"] = round(time.time() - self.started, 1)
+        if self.error:
+            out["error"] = self.error
+        return out
+
+
+# ---------------------------------------------------------------------------- training
+def training_demos(
+    spec: SkillSpec, *, paper_root: str | os.PathLike[str] | None = None
+) -> tuple[list[Demonstration], str]:
+    """The demonstrations a skill's first model trains on, per its `[training]` table.
+
+    `salat-paper:<experiment>` reads the paper's human data when the dataset is there
+    (`paper_root`, else `salat_service.bench.default_data_root()`), else asks the
+    experiment's synthetic demonstrator; `synthetic:<name>` always asks the synthetic
+    demonstrator.
+
+    Returns:
+        The demonstrations and a description of where they came from.
+
+    Raises:
+        DatasetError: No source can produce them.
+    """
+    tr = spec.training
+    if tr.origin == "salat-paper":
+        from .bench import default_data_root, load_paper_dataset
+
+        root = paper_root if paper_root is not None else default_data_root()
+        if root is not None:
+            demos = load_paper_dataset(tr.dataset, root, n=tr.n_demos)
+            return demos, f"salat-paper/{tr.dataset}: {len(demos)} human demonstrations"
+    demos = _synthetic_demos(spec)
+    return demos, f"synthetic {tr.dataset}: {len(demos)} demonstrations (seed {tr.seed})"
+
+
+def _synthetic_demos(spec: SkillSpec) -> list[Demonstration]:
+    tr = spec.training
+    n = tr.n_demos or tr.synthetic_queries
+    try:
+        if tr.dataset == "profile_transfer":
+            from .bench.profile import synthesize_profile
+
+            return list(synthesize_profile(n, seed=tr.seed))[:n]
+        from .bench.synthetic import synthesize
+
+        return list(synthesize(tr.dataset, n, seed=tr.seed))[:n]
+    except ImportError as exc:
+        raise DatasetError(
+            f"skill {spec.name!r}: no synthetic demonstrator for {tr.dataset!r} ({exc})"
+        ) from exc
+
+
+def train_skill(
+    spec: SkillSpec,
+    demos: Sequence[Demonstration],
+    *,
+    progress: Callable[[Progress], None] | None = None,
+) -> SkillModel:
+    """Fit a new model of the skill's kind on demonstrations.
+
+    A plain function of its arguments (no library, no threads), so that a spawned process
+    can run it and hand back the saved file.
+
+    Args:
+        spec: The skill.
+        demos: Its demonstrations; resampled to `spec.n_steps` points.
+        progress: Called with the model's `Progress` events.
+
+    Returns:
+        The fitted model.
+
+    Raises:
+        InputError: Demonstrations that do not match the skill's frames or dimension.
+    """
+    from .errors import InputError
+
+    if not demos:
+        raise InputError(f"skill {spec.name!r}: no demonstrations to train on")
+    bad = [i for i, d in enumerate(demos) if d.dim != spec.dim]
+    if bad:
+        raise InputError(
+            f"skill {spec.name!r} is {spec.dim}D; demonstration {bad[0]} is {demos[bad[0]].dim}D"
+        )
+    trajectories, params = stack_demos(demos, spec.n_steps)
+    A, b = spec.task.frames_from_params(params)
+    model = make_model(spec.model.kind, spec.model.config())
+    return model.fit(trajectories, A, b, progress=progress)
+
+
+# ---------------------------------------------------------------------------- files
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------- library
+class SkillLibrary:
+    """Skill specs and their trained model versions.
+
+    Thread-safe: queries call `current` from worker threads while a training thread
+    calls `add_version`.
+
+    Args:
+        specs: Skill name → spec (shipped skills, plus any defined at run time).
+        data_dir: The data folder; default `default_data_dir()`.
+        load: Load every skill's current version from the data folder now.
+    """
+
+    def __init__(
+        self,
+        specs: Mapping[str, SkillSpec],
+        data_dir: str | os.PathLike[str] | None = None,
+        *,
+        load: bool = True,
+    ) -> None:
+        self.data_dir = Path(data_dir) if data_dir is not None else default_data_dir()
+        self._specs: dict[str, SkillSpec] = dict(specs)
+        self._current: dict[str, ModelVersion] = {}
+        self._status: dict[str, TrainingStatus] = {n: TrainingStatus() for n in self._specs}
+        self._lock = threading.RLock()
+        self._closing = threading.Event()
+        if load:
+            for name in self._specs:
+                self._load_current(name)
+
+    # ------------------------------------------------------------------ specs
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Skill names, sorted."""
+        return tuple(sorted(self._specs))
+
+    def spec(self, name: str) -> SkillSpec:
+        """A skill's spec.
+
+        Raises:
+            UnknownSkillError: No such skill; the message lists the skills.
+        """
+        try:
+            return self._specs[name]
+        except KeyError:
+            raise UnknownSkillError(
+                f"unknown skill {name!r}; skills: {choices(self._specs) or '(none)'}"
+            ) from None
+
+    def add_skill(self, spec: SkillSpec) -> None:
+        """Add a skill (defined at run time); it starts with no version.
+
+        Raises:
+            ConfigError: A skill of that name exists.
+        """
+        with self._lock:
+            if spec.name in self._specs:
+                where = self._specs[spec.name].source
+                raise ConfigError(f"skill {spec.name!r} exists already ({where})")
+            self._specs[spec.name] = spec
+            self._status[spec.name] = TrainingStatus()
+            self._load_current(spec.name)
+
+    # ------------------------------------------------------------------ versions
+    def skill_dir(self, name: str) -> Path:
+        """Where a skill's model versions live."""
+        self.spec(name)
+        return self.data_dir / "models" / name
+
+    def versions(self, name: str) -> list[int]:
+        """A skill's stored version numbers, ascending."""
+        folder = self.skill_dir(name)
+        found = []
+        for p in folder.glob(f"v*{_MODEL_SUFFIX}"):
+            stem = p.name[1 : -len(_MODEL_SUFFIX)]
+            if stem.isdigit():
+                found.append(int(stem))
+        return sorted(found)
+
+    def model_path(self, name: str, version: int) -> Path:
+        """The model file of a version."""
+        return self.skill_dir(name) / f"v{version:06d}{_MODEL_SUFFIX}"
+
+    def current(self, name: str) -> ModelVersion:
+        """The version that answers queries now; hold on to it for a whole query.
+
+        Raises:
+            UnknownSkillError: No such skill.
+            NotTrainedError: No version yet; carries the training status.
+        """
+        self.spec(name)
+        mv = self._current.get(name)
+        if mv is None:
+            status = self.status(name)
+            what = {
+                "training": f"is training ({status.stage} {status.fraction:.0%})",
+                "queued": "is queued for training",
+                "failed": f"failed to train: {status.error}",
+            }.get(status.state, "has no trained model")
+            raise NotTrainedError(f"skill {name!r} {what}", status)
+        return mv
+
+    def status(self, name: str) -> TrainingStatus:
+        """A copy of the skill's training status."""
+        self.spec(name)
+        with self._lock:
+            s = self._status[name]
+            return TrainingStatus(**vars(s))
+
+    def add_version(
+        self, name: str, model: SkillModel, meta: Mapping[str, Any] | None = None
+    ) -> ModelVersion:
+        """Store a fitted model as the skill's next version and make it current.
+
+        Returns:
+            The new version.
+        """
+        spec = self.spec(name)
+        if model.dim_ != spec.dim or model.n_frames_ != len(spec.frames):
+            raise ConfigError(
+                f"skill {name!r} needs a model of {len(spec.frames)} frames in {spec.dim}D, "
+                f"got {model.n_frames_} frames in {model.dim_}D"
+            )
+        with self._lock:
+            folder = self.skill_dir(name)
+            folder.mkdir(parents=True, exist_ok=True)
+            version = max(self.versions(name), default=0) + 1
+            path = self.model_path(name, version)
+            model.save(path)
+            info = {
+                "skill": name,
+                "version": version,
+                "kind": model.kind,
+                "created": time.time(),
+                "sha256": _sha256(path),
+                **(meta or {}),
+            }
+            _write_atomic(path.with_suffix(".json"), json.dumps(info, indent=1))
+            mv = ModelVersion(name, version, model, info)
+            self._swap(mv)
+            return mv
+
+    def activate(self, name: str, version: int) -> ModelVersion:
+        """Make a stored version current (a rollback when it is older).
+
+        Raises:
+            ConfigError: No such version; the message lists the stored ones.
+        """
+        with self._lock:
+            if version not in self.versions(name):
+                raise ConfigError(
+                    f"skill {name!r} has no version {version}; versions: "
+                    f"{', '.join(map(str, self.versions(name))) or '(none)'}"
+                )
+            mv = self._read_version(name, version)
+            self._swap(mv)
+            return mv
+
+    def _swap(self, mv: ModelVersion) -> None:
+        # The file first, then memory: a restart finds what was being served.
+        _write_atomic(self.skill_dir(mv.skill) / _CURRENT, f"{mv.version}\n")
+        self._current[mv.skill] = mv
+
+    def _read_version(self, name: str, version: int) -> ModelVersion:
+        path = self.model_path(name, version)
+        meta_path = path.with_suffix(".json")
+        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+        return ModelVersion(name, version, load_model(path), meta)
+
+    def _load_current(self, name: str) -> None:
+        marker = self.skill_dir(name) / _CURRENT
+        if not marker.is_file():
+            return
+        text = marker.read_text().strip()
+        if not text.isdigit():
+            raise ConfigError(f"{marker}: expected a version number, got {text[:40]!r}")
+        mv = self._read_version(name, int(text))
+        spec = self._specs[name]
+        if mv.model.dim_ != spec.dim or mv.model.n_frames_ != len(spec.frames):
+            raise ConfigError(
+                f"{self.model_path(name, mv.version)}: a model of {mv.model.n_frames_} frames "
+                f"in {mv.model.dim_}D does not fit skill {name!r} "
+                f"({len(spec.frames)} frames in {spec.dim}D); move it away or fix the spec"
+            )
+        self._current[name] = mv
+
+    # ------------------------------------------------------------------ training
+    def untrained(self) -> list[str]:
+        """Skills with no current version."""
+        return [n for n in self.names if n not in self._current]
+
+    def mark_queued(self, names: Sequence[str]) -> None:
+        """Report skills as waiting for training (before a training thread reaches them)."""
+        with self._lock:
+            for n in names:
+                self.spec(n)
+                self._status[n] = TrainingStatus(state="queued")
+
+    def train(
+        self,
+        name: str,
+        demos: Sequence[Demonstration] | None = None,
+        *,
+        progress: Callable[[str, Progress], None] | None = None,
+    ) -> ModelVersion:
+        """Train a new version of a skill (blocking) and make it current.
+
+        Args:
+            name: The skill.
+            demos: Demonstrations; default `training_demos(spec)`.
+            progress: Called with `(skill, Progress)` events besides the status update.
+
+        Returns:
+            The new version.
+
+        Raises:
+            TrainingCancelled: `close()` was called meanwhile.
+        """
+        spec = self.spec(name)
+        started = time.time()
+        with self._lock:
+            self._status[name] = TrainingStatus(state="training", started=started)
+
+        def report(event: Progress) -> None:
+            if self._closing.is_set():
+                raise TrainingCancelled(f"training of {name!r} cancelled")
+            with self._lock:
+                s = self._status[name]
+                s.stage, s.step, s.total, s.loss = event.stage, event.step, event.total, event.loss
+            if progress is not None:
+                progress(name, event)
+
+        try:
+            source = "given"
+            if demos is None:
+                demos, source = training_demos(spec)
+            model = train_skill(spec, demos, progress=report)
+            mv = self.add_version(
+                name,
+                model,
+                {"n_demos": len(demos), "source": source, "train_seconds": time.time() - started},
+            )
+        except TrainingCancelled:
+            with self._lock:
+                self._status[name] = TrainingStatus(state="idle")
+            raise
+        except Exception as exc:
+            with self._lock:
+                self._status[name] = TrainingStatus(
+                    state="failed", started=started, error=f"{type(exc).__name__}: {exc}"
+                )
+            raise
+        with self._lock:
+            self._status[name] = TrainingStatus()
+        return mv
+
+    def close(self) -> None:
+        """Stop training runs at their next progress event."""
+        self._closing.set()
