@@ -182,9 +182,11 @@ def _synthetic_demos(spec: SkillSpec) -> list[Demonstration]:
             from .bench.profile import synthesize_profile
 
             return list(synthesize_profile(n, seed=tr.seed))[:n]
+        from .bench import sample_queries
         from .bench.synthetic import synthesize
 
-        return list(synthesize(tr.dataset, n, seed=tr.seed))[:n]
+        queries = sample_queries(tr.dataset, "train", n, seed=tr.seed)
+        return synthesize(tr.dataset, queries, tr.seed, n_steps=spec.n_steps)
     except ImportError as exc:
         raise DatasetError(
             f"skill {spec.name!r}: no synthetic demonstrator for {tr.dataset!r} ({exc})"

@@ -29,8 +29,8 @@ optional success checker, and how skill space is placed into a robot's base fram
     kind = "docker:docker"              # <checker>:<experiment>
     criterion = "strict"
 
-    [placement]                         # optional: skill space in a robot's base frame
-    origin = [0.45, -0.15, 0.0]         # [m]
+    [placement]                         # optional: `salat_service.kinematics.Placement`
+    origin = [0.45, -0.15, 0.0]         # [m] skill origin in the robot's base frame
     rpy = [0.0, 0.0, 0.0]               # [rad]
     scale = 0.01                        # [m / skill unit]
     tool = "down"                       # "down" (tool ⟂ table) or "position"
@@ -42,7 +42,6 @@ The same content arrives as a map when a skill is defined at run time
 from __future__ import annotations
 
 import dataclasses
-import math
 import re
 import sys
 from collections.abc import Mapping
@@ -52,6 +51,7 @@ from typing import Any
 
 from .errors import ConfigError, choices
 from .frames import FrameSpec, TaskSpec
+from .kinematics import Placement
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -61,11 +61,9 @@ else:  # pragma: no cover (Python 3.10)
 __all__ = [
     "NAME_PATTERN",
     "SKILL_FILE",
-    "TOOL_MODES",
     "TRAINING_SOURCES",
     "CheckSpec",
     "ModelSpec",
-    "PlacementSpec",
     "SkillSpec",
     "TrainingSpec",
     "default_skills_dir",
@@ -77,7 +75,6 @@ SKILL_FILE = "skill.toml"
 # Skill and robot names end up inside Zenoh key expressions and folder names.
 NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 TRAINING_SOURCES = ("salat-paper", "synthetic")
-TOOL_MODES = ("down", "position")
 MAX_STEPS = 5000
 
 
@@ -87,17 +84,6 @@ def _check_name(name: Any, what: str) -> str:
             f"{what} {name!r} must be 1-64 characters of a-z, 0-9 and _, starting with a letter"
         )
     return name
-
-
-def _vector(value: Any, n: int, what: str) -> tuple[float, ...]:
-    if (
-        not isinstance(value, list | tuple)
-        or len(value) != n
-        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-        or not all(math.isfinite(v) for v in value)
-    ):
-        raise ConfigError(f"{what} must be a list of {n} finite numbers, got {value!r}")
-    return tuple(float(v) for v in value)
 
 
 @dataclass(frozen=True)
@@ -205,35 +191,6 @@ class CheckSpec:
 
 
 @dataclass(frozen=True)
-class PlacementSpec:
-    """Where skill space sits in a robot's base frame.
-
-    A skill point `p` [unit] maps to `R(rpy) · (scale · p) + origin` [m] (a planar skill
-    gets z = 0 first).
-
-    Attributes:
-        origin: `(3,)` skill origin in the base frame [m].
-        rpy: `(3,)` roll, pitch, yaw of skill axes in the base frame [rad].
-        scale: Metres per skill unit.
-        tool: `"down"`: the tool points along −z of skill space (perpendicular to a
-            table), full-pose IK; `"position"`: position-only IK.
-    """
-
-    origin: tuple[float, float, float]
-    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    scale: float = 1.0
-    tool: str = "down"
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "origin", _vector(self.origin, 3, "placement.origin"))
-        object.__setattr__(self, "rpy", _vector(self.rpy, 3, "placement.rpy"))
-        if not isinstance(self.scale, int | float) or not 0 < self.scale < math.inf:
-            raise ConfigError(f"placement.scale must be a positive number, got {self.scale!r}")
-        if self.tool not in TOOL_MODES:
-            raise ConfigError(f"placement.tool {self.tool!r} unknown; valid: {choices(TOOL_MODES)}")
-
-
-@dataclass(frozen=True)
 class SkillSpec:
     """One skill.
 
@@ -248,7 +205,8 @@ class SkillSpec:
         model: Model kind and settings.
         training: Where first demonstrations come from.
         check: Success checker, if the skill has one.
-        placement: Placement into a robot's base frame, if the skill can drive a robot.
+        placement: Placement into a robot's base frame (`salat_service.kinematics`), if
+            the skill can drive a robot.
         source: Where the spec was read from (file path or `"<define>"`).
     """
 
@@ -262,7 +220,7 @@ class SkillSpec:
     training: TrainingSpec
     duration: float = 5.0
     check: CheckSpec | None = None
-    placement: PlacementSpec | None = None
+    placement: Placement | None = None
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -322,11 +280,7 @@ class SkillSpec:
             model=_table(ModelSpec, data["model"], "model"),
             training=_table(TrainingSpec, data["training"], "training"),
             check=None if "check" not in data else _table(CheckSpec, data["check"], "check"),
-            placement=(
-                None
-                if "placement" not in data
-                else _table(PlacementSpec, data["placement"], "placement")
-            ),
+            placement=None if "placement" not in data else _placement(data["placement"]),
             source=source,
         )
 
@@ -341,6 +295,13 @@ class SkillSpec:
                 k: list(v) if isinstance(v, tuple) else v for k, v in out["placement"].items()
             }
         return {k: v for k, v in out.items() if v is not None}
+
+
+def _placement(data: Any) -> Placement:
+    try:
+        return Placement.from_mapping(data)
+    except ConfigError as exc:
+        raise ConfigError(f"placement: {exc}") from None
 
 
 def _table(cls: type, data: Any, where: str) -> Any:

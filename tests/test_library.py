@@ -18,7 +18,7 @@ from salat_service.library import (
     training_demos,
 )
 from salat_service.models import Progress, load_model
-from salat_service.skills import load_skills
+from salat_service.skills import SkillSpec, load_skills
 
 QUERY = {"start": [1.0, 1.0, 0.3], "goal": [12.0, 12.0, 3.5]}
 
@@ -180,3 +180,13 @@ def test_shipped_docker_skill_trains_on_the_paper_data() -> None:
     demos, source = training_demos(load_skills()["docker"])
     assert len(demos) == 20 and source.startswith("salat-paper/docker: 20 human")
     assert demos[0].trajectory.shape == (30, 2) and set(demos[0].params) == {"start", "goal"}
+
+
+def test_synthetic_source_uses_the_experiments_demonstrator() -> None:
+    docker = load_skills()["docker"].to_dict()
+    docker["training"] = {"source": "synthetic:docker", "n_demos": 3, "seed": 4}
+    spec = SkillSpec.from_dict(docker)
+    demos, source = training_demos(spec)
+    assert source == "synthetic docker: 3 demonstrations (seed 4)"
+    assert [d.trajectory.shape for d in demos] == [(30, 2)] * 3
+    assert demos[0].meta.source == "synthetic" and set(demos[0].params) == {"start", "goal"}

@@ -75,9 +75,10 @@ def test_dict_round_trip() -> None:
         ({"model": {"kind": "lstm"}}, "valid kinds: alpha_tpgmm, salat, salit, tpgmm"),
         ({"training": {"source": "youtube:wipe"}}, "origin one of salat-paper, synthetic"),
         ({"training": {"source": "synthetic:x", "n_demos": 0}}, "training.n_demos"),
-        ({"placement": {"origin": [0, 0]}}, "placement.origin must be a list of 3"),
-        ({"placement": {"origin": [0, 0, 0], "tool": "up"}}, "valid: down, position"),
-        ({"placement": {"origin": [0, 0, 0], "scale": -1}}, "placement.scale"),
+        ({"placement": {"origin": [0, 0]}}, "placement: placement origin must be three"),
+        ({"placement": {"origin": [0, 0, 0], "tool": "up"}}, "valid modes: down, position"),
+        ({"placement": {"origin": [0, 0, 0], "scale": -1}}, "scale must be positive"),
+        ({"placement": {"height": 1}}, "unknown keys ['height'] in [placement]"),
         ({"check": {"criterion": "strict"}}, "check"),
     ],
 )
