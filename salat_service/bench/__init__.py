@@ -1,9 +1,10 @@
-"""The docker benchmark: experiments, geometry and checker, paper data, samplers."""
+"""The docker benchmark: experiments, geometry and checker, paper data, samplers, demonstrator."""
 
 from .dataset import default_data_root, load_demo_folder, load_paper_dataset, load_queries
 from .docker import check, check_details
 from .experiments import EXPERIMENTS, Experiment, get_experiment
 from .queries import sample_queries
+from .synthetic import synthesize
 
 __all__ = [
     "EXPERIMENTS",
@@ -16,4 +17,5 @@ __all__ = [
     "load_paper_dataset",
     "load_queries",
     "sample_queries",
+    "synthesize",
 ]

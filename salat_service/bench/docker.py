@@ -29,6 +29,7 @@ __all__ = [
     "SLOT",
     "TUNNEL_BARS",
     "TUNNEL_CORRIDOR",
+    "blocked_openings",
     "check",
     "check_details",
 ]
@@ -251,3 +252,44 @@ def check(
     if criterion not in CRITERIA:
         raise ConfigError(f"unknown criterion {criterion!r}; valid criteria: {choices(CRITERIA)}")
     return check_details(experiment, trajectories, queries)[criterion]
+
+
+def blocked_openings(experiment: str | Experiment, queries: Any) -> dict[str, np.ndarray]:
+    """Which openings (slot mouths, tunnel ends) lie wholly inside the obstacle, per query.
+
+    Leaving the start slot (or entering the goal slot, or the tunnel) means crossing its
+    opening, the segment `x = mouth`, `|y| <= 0.9`; where the obstacle disc covers all of
+    it, no trajectory passes the query under either criterion. Uniform draws from the
+    docker-obstacle test ranges contain a few.
+
+    Args:
+        experiment: The experiment or its name.
+        queries: `(N, width)` query rows.
+
+    Returns:
+        Opening name (`"start docker's slot"`, `"goal docker's slot"`, `"tunnel's -x end"`,
+        `"tunnel's +x end"`) → `(N,)` booleans; empty without an obstacle.
+    """
+    exp = get_experiment(experiment)
+    q = np.atleast_2d(np.asarray(queries, dtype=float))
+    if q.ndim != 2 or q.shape[1] != exp.task.width:
+        raise InputError(
+            f"{exp.name}: queries must have shape (N, {exp.task.width}), got {q.shape}"
+        )
+    if not exp.has_obstacle:
+        return {}
+    params = exp.task.split_row(q)
+    openings = [("start docker's slot", params["start"], SLOT[1], SLOT[2])]
+    if exp.has_tunnel:
+        openings += [("tunnel's -x end", params["tunnel"], *TUNNEL_CORRIDOR[::2])]
+        openings += [("tunnel's +x end", params["tunnel"], *TUNNEL_CORRIDOR[1:])]
+    else:
+        openings += [("goal docker's slot", params["goal"], SLOT[1], SLOT[2])]
+    out = {}
+    for name, pose, x, half in openings:
+        # The disc is convex: it covers the opening iff it covers both of its ends.
+        centre = _to_frame(params["obstacle"][:, None, :], pose)  # (N, 1, 2) in the pose's frame
+        corners = np.array([[x, half], [x, -half]])
+        dist = np.hypot(*np.moveaxis(corners[None] - centre, -1, 0))
+        out[name] = (dist < OBSTACLE_RADIUS).all(axis=1)
+    return out
