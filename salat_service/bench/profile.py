@@ -262,8 +262,8 @@ def _one_demo(rng: np.random.Generator, row: np.ndarray, mode: int) -> np.ndarra
 
         return path
 
-    exit_point = along(source, out_x, out_x)(np.zeros(1))[0]
-    entry_point = along(goal, in_x0, in_x0)(np.zeros(1))[0]
+    exit_point = _in_frame(source, np.array([[out_x, 0.0, SLOT_HEIGHT]]))[0]
+    entry_point = _in_frame(goal, np.array([[in_x0, 0.0, SLOT_HEIGHT]]))[0]
     # A cubic Bézier whose handles rise straight up: the tool lifts clear of the slot end
     # before it moves over, and comes down before it slides in; 4/3 gives the peak height.
     up = np.array([0.0, 0.0, 4.0 / 3.0 * peak])
