@@ -52,6 +52,9 @@ class SkillClient:
             `tcp/127.0.0.1:7447`.
         namespace: The servers' key namespace.
         timeout: Seconds to wait for an answer.
+
+    Raises:
+        WireError: `no_server` when a client-mode session finds nothing to connect to.
     """
 
     def __init__(
@@ -68,7 +71,12 @@ class SkillClient:
         self._owned = session is None
         if session is None:
             config = config or session_config(mode="client", connect=connect)
-            session = zenoh.open(config)
+            try:
+                session = zenoh.open(config)
+            except zenoh.ZError as exc:  # a client-mode session needs a peer or router up
+                raise WireError(
+                    ErrorCode.NO_SERVER, f"cannot open a Zenoh session: {exc}"
+                ) from None
         self.session = session
 
     def __enter__(self) -> SkillClient:

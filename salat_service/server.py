@@ -22,10 +22,9 @@ from __future__ import annotations
 import logging
 import queue
 import threading
-import time
 import uuid
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
@@ -44,7 +43,7 @@ from .wire import (
     unpack,
 )
 
-__all__ = ["ServerConfig", "SkillServer"]
+__all__ = ["ServeOptions", "ServerConfig", "SkillServer", "serve"]
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +58,8 @@ class ServerConfig:
         namespace: Key namespace (`salat` gives `salat/skills/...`).
         server_id: Name in the liveliness token; default a random 12-hex-digit id.
         workers: Worker threads answering queries.
-        queue_size: Queries waiting beyond which new ones get `overloaded`.
+        queue_size: Most queries waiting or being answered; beyond it new ones get
+            `overloaded` at once.
         max_batch: Most queued generate requests of one skill answered in one forward pass.
     """
 
@@ -86,7 +86,6 @@ class _Job:
     kind: str  # "list", "info" or "generate"
     query: Any  # zenoh.Query
     key: str
-    received: float
 
 
 class SkillServer:
@@ -118,6 +117,8 @@ class SkillServer:
         self._entities: list[Any] = []
         self._session: zenoh.Session | None = None
         self._stopped = threading.Event()
+        self._pending = 0  # queries admitted and not yet answered
+        self._pending_lock = threading.Lock()
 
     @property
     def server_id(self) -> str:
@@ -191,7 +192,7 @@ class SkillServer:
             try:
                 if self._stopped.is_set():
                     self._refuse(query, WireError(ErrorCode.OVERLOADED, "server shutting down"))
-                elif self._queue.qsize() >= self.config.queue_size:
+                elif not self._admit():
                     self._refuse(
                         query,
                         WireError(
@@ -201,12 +202,23 @@ class SkillServer:
                         ),
                     )
                 else:
-                    job = _Job(kind, query, str(query.key_expr), time.perf_counter())
-                    self._queue.put_nowait(job)
+                    self._queue.put_nowait(_Job(kind, query, str(query.key_expr)))
             except Exception:
                 log.exception("query callback failed")
 
         return on_query
+
+    def _admit(self) -> bool:
+        """Count a query in if fewer than `queue_size` are waiting or being answered."""
+        with self._pending_lock:
+            if self._pending >= self.config.queue_size:
+                return False
+            self._pending += 1
+            return True
+
+    def _done(self) -> None:
+        with self._pending_lock:
+            self._pending -= 1
 
     @staticmethod
     def _refuse(query: zenoh.Query, error: WireError) -> None:
@@ -239,6 +251,9 @@ class SkillServer:
                 log.exception("worker failed on a batch")
                 for j in batch:
                     self._refuse(j.query, WireError(ErrorCode.INTERNAL, "worker failure"))
+            finally:
+                for _ in batch:
+                    self._done()
 
     def _answer(self, batch: list[_Job]) -> None:
         generate: dict[str, list[tuple[_Job, GenerateRequest]]] = defaultdict(list)
@@ -285,3 +300,102 @@ class SkillServer:
         error = to_wire_error(exc)
         log.debug("%s on %s: %s", error.code.value, job.key, error.message)
         self._refuse(job.query, error)
+
+
+@dataclass(frozen=True)
+class ServeOptions:
+    """What `salat serve` runs.
+
+    Attributes:
+        data_dir: Data folder; default `$SALAT_HOME` or `./.salat/`.
+        skills_dir: Folder of `<name>/skill.toml`; default the shipped `skills/`.
+        listen: Endpoints to listen on; default `tcp/127.0.0.1:7447` unless a config file
+            or `connect` is given.
+        connect: Endpoints to connect to (a router, other peers).
+        config_file: A Zenoh JSON5 config file.
+        mode: Zenoh mode; default the config file's, else `peer`.
+        train: Train skills that have no model yet, in the background while serving.
+        progress: Show a progress bar while training.
+        server: Server settings (namespace, id, workers, queue).
+    """
+
+    data_dir: str | None = None
+    skills_dir: str | None = None
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None
+    mode: str | None = None
+    train: bool = True
+    progress: bool = True
+    server: ServerConfig = field(default_factory=ServerConfig)
+
+
+def serve(options: ServeOptions, stop: threading.Event) -> None:
+    """Load the skills, start the server, train what is missing, serve until `stop` is set.
+
+    Skills without a model answer `not_trained` (with progress) while they train on a
+    background thread, one after another.
+    """
+    from .library import SkillLibrary
+    from .network import DEFAULT_ENDPOINT, session_config
+    from .skills import load_skills
+
+    library = SkillLibrary(load_skills(options.skills_dir), options.data_dir)
+    listen = options.listen
+    if not listen and options.config_file is None and not options.connect:
+        listen = (DEFAULT_ENDPOINT,)
+    zconf = session_config(
+        mode=options.mode,
+        listen=listen,
+        connect=options.connect,
+        config_file=options.config_file,
+    )
+    with SkillServer(SkillService(library), zconf, options.server) as server:
+        where = ", ".join(listen or options.connect) or options.config_file
+        log.info(
+            "server %s: %d skills (%s) on %s, data in %s",
+            server.server_id,
+            len(library.names),
+            ", ".join(library.names),
+            where,
+            library.data_dir,
+        )
+        todo = library.untrained() if options.train else []
+        if todo:
+            library.mark_queued(todo)
+            threading.Thread(
+                target=_train_all,
+                args=(library, todo, options.progress),
+                name="salat-training",
+                daemon=True,  # a shutdown must not wait for an epoch to end
+            ).start()
+        stop.wait()
+        log.info("server %s: stopping", server.server_id)
+        library.close()
+
+
+def _train_all(library: Any, names: list[str], progress: bool) -> None:
+    from tqdm import tqdm
+
+    from .library import TrainingCancelled
+
+    for name in names:
+        bar = tqdm(desc=f"training {name}", unit="step", disable=not progress, leave=True)
+
+        def show(_skill: str, event: Any, bar: Any = bar) -> None:
+            if bar.total != event.total:
+                bar.reset(total=event.total)
+            bar.n = event.step
+            loss = "" if event.loss is None else f" loss {event.loss:.4g}"
+            bar.set_postfix_str(f"{event.stage}{loss}", refresh=False)
+            bar.refresh()
+
+        try:
+            mv = library.train(name, progress=show)
+            log.info("skill %s: version %d trained (%s)", name, mv.version, mv.meta["source"])
+        except TrainingCancelled:
+            return
+        except Exception:
+            log.exception("skill %s: training failed", name)
+        finally:
+            bar.close()

@@ -1,0 +1,77 @@
+"""`salat serve`: the skill server, trained on first start, answering over Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+
+from ..network import DEFAULT_ENDPOINT, MODES
+from ..server import ServeOptions, ServerConfig, serve
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `salat serve`."""
+    p = subparsers.add_parser(
+        "serve",
+        help="serve the skill library over Zenoh (trains skills that have no model yet)",
+        description=(
+            f"Start a Zenoh peer (default: listening on {DEFAULT_ENDPOINT}, multicast "
+            "scouting off), train any skill without a model in the background (those answer "
+            "not_trained with progress meanwhile) and answer skill queries until SIGINT/SIGTERM."
+        ),
+    )
+    p.add_argument("--data-dir", help="data folder (default $SALAT_HOME or ./.salat)")
+    p.add_argument("--skills-dir", help="folder of <name>/skill.toml (default: shipped skills/)")
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect to"
+    )
+    p.add_argument("--config", help="a Zenoh JSON5 config file (the options above override it)")
+    p.add_argument("--mode", choices=MODES, help="Zenoh mode (default: the config's, else peer)")
+    p.add_argument("--namespace", default="salat", help="key namespace (default salat)")
+    p.add_argument("--server-id", help="id of the liveliness token (default random)")
+    p.add_argument("--workers", type=int, default=2, help="worker threads (default 2)")
+    p.add_argument(
+        "--queue-size", type=int, default=64, help="waiting queries before overloaded (64)"
+    )
+    p.add_argument("--no-train", action="store_true", help="do not train skills that have no model")
+    p.add_argument("--no-progress", action="store_true", help="no training progress bar")
+    p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    options = ServeOptions(
+        data_dir=args.data_dir,
+        skills_dir=args.skills_dir,
+        listen=tuple(args.listen),
+        connect=tuple(args.connect),
+        config_file=args.config,
+        mode=args.mode,
+        train=not args.no_train,
+        progress=not args.no_progress,
+        server=ServerConfig(
+            namespace=args.namespace,
+            server_id=args.server_id,
+            workers=args.workers,
+            queue_size=args.queue_size,
+        ),
+    )
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    serve(options, stop)
+    return 0
