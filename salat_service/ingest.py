@@ -185,6 +185,19 @@ class SessionAssembler:
         """Distinct samples received so far."""
         return len(self._seq)
 
+    @property
+    def max_seq(self) -> int:
+        """Highest sequence number received so far (-1 before the first sample)."""
+        return self._max_seq
+
+    def spoil(self, problem: str) -> None:
+        """Doom the session for a reason found outside (e.g. an undecodable message).
+
+        Args:
+            problem: What was wrong; the `end` answer refuses the session with it.
+        """
+        self._malformed = self._malformed or problem
+
     def add(self, seq: int, t: float, pose: Any, joints: Any = None, *, now: float) -> None:
         """Take one sample as it arrived.
 
@@ -487,6 +500,10 @@ class SessionTable:
             return False
         assembler.add(seq, t, pose, joints, now=now)
         return True
+
+    def get(self, skill: str, session_id: str) -> SessionAssembler | None:
+        """The open session, `None` if it is not open."""
+        return self._open.get((skill, session_id))
 
     def end(
         self,
