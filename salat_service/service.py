@@ -61,7 +61,13 @@ def resolve_checker(check: CheckSpec) -> Checker:
             return docker_check(exp, trajectories, rows, check.criterion)
 
         return run
-    raise ConfigError(f"unknown checker {family!r} in check.kind {check.kind!r}; valid: docker")
+    if family == "profile" and experiment == "profile_transfer":
+        from .bench.profile import check_profile
+
+        return lambda trajectories, rows: check_profile(trajectories, rows)["success"]
+    raise ConfigError(
+        f"unknown checker {check.kind!r}; valid: docker:<experiment>, profile:profile_transfer"
+    )
 
 
 def to_wire_error(exc: BaseException) -> WireError:

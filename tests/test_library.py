@@ -190,3 +190,10 @@ def test_synthetic_source_uses_the_experiments_demonstrator() -> None:
     assert source == "synthetic docker: 3 demonstrations (seed 4)"
     assert [d.trajectory.shape for d in demos] == [(30, 2)] * 3
     assert demos[0].meta.source == "synthetic" and set(demos[0].params) == {"start", "goal"}
+
+
+def test_profile_transfer_trains_on_the_two_mode_demonstrator() -> None:
+    demos, source = training_demos(load_skills()["profile_transfer"])
+    assert len(demos) == 16 and source.startswith("synthetic profile_transfer: 16")
+    assert {d.meta.extra["mode"] for d in demos} == {"+1", "-1"}
+    assert all(d.dim == 3 and d.times is not None for d in demos)

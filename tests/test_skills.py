@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from salat_service.bench import EXPERIMENTS
+from salat_service.bench import EXPERIMENTS, profile
 from salat_service.errors import ConfigError
 from salat_service.skills import SkillSpec, load_skill, load_skills
 
@@ -37,10 +37,14 @@ def test_docker_skills_match_the_benchmark_experiments(name: str) -> None:
     assert spec.placement is not None and spec.placement.tool == "down"
 
 
-def test_profile_transfer_is_3d_with_two_planar_frames() -> None:
+def test_profile_transfer_matches_the_robot_task() -> None:
     spec = SHIPPED["profile_transfer"]
-    assert spec.dim == 3 and spec.n_steps == 100 and spec.units.startswith("m")
+    assert spec.units == "m" and spec.task == profile.PROFILE_TASK
+    assert spec.n_steps == profile.N_STEPS == 100 and spec.duration == profile.DURATION
     assert [(f.name, f.layout) for f in spec.frames] == [("source", "pose2d"), ("goal", "pose2d")]
+    assert spec.placement == profile.PLACEMENT
+    assert spec.training.source == "synthetic:profile_transfer" and spec.training.n_demos == 16
+    assert spec.check is not None and spec.check.kind == "profile:profile_transfer"
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
