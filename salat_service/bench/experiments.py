@@ -30,6 +30,7 @@ class Experiment:
         task: Frames (start docker first) and dimension 2.
         n_steps: Points per trajectory T the paper uses.
         n_train: How many of the dataset's demonstrations the paper trains on (`None`: all).
+        n_demos: How many demonstrations the paper dataset holds.
         train_ranges: `(low, high)` per query column of the training queries.
         test_ranges: `(low, high)` per query column of the (extrapolation) test queries.
         returns_to_start: Whether the trajectory must end back in the start docker
@@ -41,9 +42,15 @@ class Experiment:
     task: TaskSpec
     n_steps: int
     n_train: int | None
+    n_demos: int
     train_ranges: tuple[Range, ...]
     test_ranges: tuple[Range, ...]
     returns_to_start: bool
+
+    @property
+    def n_paper_train(self) -> int:
+        """Number of demonstrations the paper trains on (and a synthetic stand-in draws)."""
+        return self.n_demos if self.n_train is None else self.n_train
 
     def __post_init__(self) -> None:
         for split, ranges in (("train", self.train_ranges), ("test", self.test_ranges)):
@@ -86,6 +93,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             task=TaskSpec.from_pairs([("start", "pose2d"), ("goal", "pose2d")], dim=2),
             n_steps=30,
             n_train=20,
+            n_demos=98,
             train_ranges=(*_START_TRAIN, (10.0, 15.0), (10.0, 15.0), (_PI, 3 * _PI / 2)),
             test_ranges=(
                 (0.0, 15.0),
@@ -105,6 +113,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             ),
             n_steps=30,
             n_train=None,
+            n_demos=50,
             train_ranges=(*_START_TRAIN, *_FAR_TRAIN, (15.0, 20.0), (15.0, 20.0)),
             test_ranges=(
                 (0.0, 5.0),
@@ -126,6 +135,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             ),
             n_steps=100,
             n_train=None,
+            n_demos=28,
             train_ranges=(*_START_TRAIN, *_FAR_TRAIN, (11.5, 19.5), (10.0, 19.5)),
             test_ranges=(
                 (-5.0, 0.0),

@@ -1,0 +1,483 @@
+"""The docker benchmark runner: train each method on each experiment, score its test trajectories.
+
+    results = run_benchmark(BenchConfig(experiments=("docker",), methods=("tpgmm",)))
+    print(format_table(summarize(results)))
+
+For every (experiment, method, seed): the model (`make_model(method, seed=seed)` where its
+config has a seed) is trained on the experiment's training demonstrations (the paper's
+human data when present, else the synthetic demonstrator on training-range queries), then
+generates the mean trajectory for each test query (a seeded draw from the test ranges, or
+a file); both criteria score them. With `best_of = N`, models that can sample also draw N
+trajectories per query and keep the one the strict criterion prefers: that figure is
+reported beside the mean-trajectory one, never instead of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import statistics
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..demos import Demonstration, stack_demos
+from ..errors import ConfigError, DatasetError, InputError, choices
+from ..models import MODEL_KINDS, SkillModel, make_model, model_class
+from .dataset import QUERIES_FILE, default_data_root, load_demo_folder, load_paper_dataset
+from .dataset import load_queries as load_query_file
+from .docker import blocked_openings, check_details
+from .experiments import EXPERIMENTS, Experiment, get_experiment
+from .queries import sample_queries
+from .synthetic import synthesize
+
+__all__ = [
+    "BenchConfig",
+    "Result",
+    "Summary",
+    "format_table",
+    "pick_best",
+    "run_benchmark",
+    "summarize",
+    "write_report",
+]
+
+# Queries of the batch whose generation latency is measured.
+LATENCY_BATCH = 100
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What `run_benchmark` runs.
+
+    Attributes:
+        experiments: Experiment names (keys of `EXPERIMENTS`).
+        methods: Model kinds (keys of `MODEL_KINDS`).
+        seeds: One run per seed: the model's seed and the seed of the test-query draw.
+        n_test: Test queries drawn per seed (ignored with `test_queries`).
+        train_data: A dataset root holding `<experiment folder>/`, or one folder of the
+            paper's format (then only one experiment); `None`: the paper data when
+            present, else the synthetic demonstrator.
+        synthetic: Train on the synthetic demonstrator even where the paper data is.
+        test_queries: A CSV file of query rows in the paper's column order (then only one
+            experiment); `None`: seeded draws from the test ranges.
+        out: Folder for trajectories, per-query success, plots and the report; `None`:
+            nothing is written.
+        best_of: Samples per query for the best-of-N figure; 0 turns it off.
+        data_seed: Seed of the synthetic training data (the same for every model seed).
+        latency_repeats: Calls whose median is the one-query latency.
+        model_overrides: Method → config fields to override (e.g. fewer epochs).
+        progress: Show a tqdm bar over (experiment, method, seed).
+    """
+
+    experiments: tuple[str, ...] = tuple(EXPERIMENTS)
+    methods: tuple[str, ...] = tuple(MODEL_KINDS)
+    seeds: tuple[int, ...] = (0,)
+    n_test: int = 100
+    train_data: Path | None = None
+    synthetic: bool = False
+    test_queries: Path | None = None
+    out: Path | None = None
+    best_of: int = 0
+    data_seed: int = 0
+    latency_repeats: int = 21
+    model_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name, valid, values in (
+            ("experiment", EXPERIMENTS, self.experiments),
+            ("method", MODEL_KINDS, self.methods),
+        ):
+            if not values:
+                raise ConfigError(f"no {name} selected; valid: {choices(valid)}")
+            unknown = [v for v in values if v not in valid]
+            if unknown:
+                raise ConfigError(f"unknown {name} {unknown[0]!r}; valid: {choices(valid)}")
+        if not self.seeds or any(not isinstance(s, int) or s < 0 for s in self.seeds):
+            raise ConfigError(f"seeds must be non-negative integers, got {self.seeds!r}")
+        for name in ("n_test", "latency_repeats"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        if not isinstance(self.best_of, int) or self.best_of < 0:
+            raise ConfigError(f"best_of must be a non-negative integer, got {self.best_of!r}")
+        if self.synthetic and self.train_data is not None:
+            raise ConfigError("choose either training data or the synthetic demonstrator")
+        if self.test_queries is not None and len(self.experiments) != 1:
+            raise ConfigError("a test-query file holds one experiment's columns: select one")
+        unknown = [m for m in self.model_overrides if m not in MODEL_KINDS]
+        if unknown:
+            raise ConfigError(f"overrides for unknown method {unknown[0]!r}")
+
+
+@dataclass(frozen=True)
+class Result:
+    """One (experiment, method, seed) run.
+
+    Attributes:
+        experiment: Experiment name.
+        method: Model kind.
+        seed: The run's seed.
+        train_source: Where the training demonstrations came from.
+        n_train: Training demonstrations.
+        n_test: Test queries.
+        n_blocked: Test queries no trajectory can pass (obstacle over an opening).
+        paper: Success rate of the mean trajectories, paper criterion.
+        strict: Success rate of the mean trajectories, strict criterion.
+        best_paper: Best-of-N success rate, paper criterion (`None`: not run or the
+            model cannot sample).
+        best_strict: Best-of-N success rate, strict criterion.
+        train_s: Training time [s].
+        latency_one_ms: Median generation time for one query [ms].
+        latency_batch_ms: Median generation time for a batch of `LATENCY_BATCH` [ms].
+    """
+
+    experiment: str
+    method: str
+    seed: int
+    train_source: str
+    n_train: int
+    n_test: int
+    n_blocked: int
+    paper: float
+    strict: float
+    best_paper: float | None
+    best_strict: float | None
+    train_s: float
+    latency_one_ms: float
+    latency_batch_ms: float
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Results of one (experiment, method) over seeds: means and standard deviations."""
+
+    experiment: str
+    method: str
+    n_seeds: int
+    train_source: str
+    paper: tuple[float, float]
+    strict: tuple[float, float]
+    best_paper: tuple[float, float] | None
+    best_strict: tuple[float, float] | None
+    train_s: float
+    latency_one_ms: float
+    latency_batch_ms: float
+
+
+def pick_best(
+    experiment: str | Experiment, candidates: np.ndarray, queries: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Choose per query the candidate the strict criterion prefers.
+
+    A candidate passing strict beats one passing only the paper criterion, which beats
+    one passing neither; ties go to the first.
+
+    Args:
+        experiment: The experiment or its name.
+        candidates: `(M, S, T, 2)` S candidate trajectories per query [unit].
+        queries: `(M, width)` query rows.
+
+    Returns:
+        `(M, T, 2)` the chosen trajectories and `(M,)` their candidate indices.
+    """
+    m, s = candidates.shape[:2]
+    flat = candidates.reshape(m * s, *candidates.shape[2:])
+    d = check_details(experiment, flat, np.repeat(queries, s, axis=0))
+    score = (2 * d["strict"].astype(int) + d["paper"].astype(int)).reshape(m, s)
+    index = score.argmax(axis=1)
+    return candidates[np.arange(m), index], index
+
+
+def _training_data(exp: Experiment, cfg: BenchConfig) -> tuple[list[Demonstration], str]:
+    """Training demonstrations and a description of their source."""
+    if cfg.train_data is not None:
+        root = Path(cfg.train_data)
+        if (root / QUERIES_FILE).is_file():
+            if len(cfg.experiments) != 1:
+                raise ConfigError(
+                    f"{root} is one dataset folder: select one experiment, or give the root "
+                    f"holding {', '.join(e.folder for e in EXPERIMENTS.values())}/"
+                )
+            demos = load_demo_folder(root, exp)
+            return demos, f"{root}: {len(demos)} demonstrations"
+        if not (root / exp.folder).is_dir():
+            raise DatasetError(
+                f"{root}: neither a dataset folder (with {QUERIES_FILE}) "
+                f"nor a root holding {exp.folder}/"
+            )
+        demos = load_paper_dataset(exp, root)
+        return demos, f"{root / exp.folder}: first {len(demos)} demonstrations"
+    root = None if cfg.synthetic else default_data_root()
+    if root is not None:
+        demos = load_paper_dataset(exp, root)
+        return demos, f"salat-paper ({root / exp.folder}): {len(demos)} human demonstrations"
+    n = exp.n_paper_train
+    queries = sample_queries(exp, "train", n, seed=cfg.data_seed)
+    demos = synthesize(exp, queries, seed=cfg.data_seed)
+    return demos, f"synthetic: {n} demonstrations on training-range queries (seed {cfg.data_seed})"
+
+
+def _make(method: str, seed: int, overrides: Mapping[str, Any]) -> SkillModel:
+    """A new model; the seed goes to its config where the config has one."""
+    fields = {f.name for f in dataclasses.fields(model_class(method).config_class)}
+    extra = {"seed": seed} if "seed" in fields else {}
+    return make_model(method, **extra, **dict(overrides))
+
+
+def _median_ms(fn: Callable[[], Any], repeats: int) -> float:
+    fn()  # warm-up: first-call allocations and lazy imports are not latency
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def _rate(x: np.ndarray) -> float:
+    return float(np.mean(x)) if len(x) else 0.0
+
+
+def _run_one(
+    exp: Experiment,
+    method: str,
+    seed: int,
+    demos: list[Demonstration],
+    source: str,
+    cfg: BenchConfig,
+) -> Result:
+    traj, params = stack_demos(demos, exp.n_steps)
+    A, b = exp.task.frames_from_params(params)
+    model = _make(method, seed, cfg.model_overrides.get(method, {}))
+    t0 = time.perf_counter()
+    model.fit(traj, A, b)
+    train_s = time.perf_counter() - t0
+
+    if cfg.test_queries is not None:
+        queries = load_query_file(cfg.test_queries, exp)
+    else:
+        queries = sample_queries(exp, "test", cfg.n_test, seed)
+    A_q, b_q = exp.task.frames_from_params(queries)
+    gen = model.generate(A_q, b_q, n_steps=exp.n_steps)
+    details = check_details(exp, gen.trajectories, queries)
+
+    best = None
+    if cfg.best_of:
+        try:
+            samples = model.sample(A_q, b_q, cfg.best_of, seed=seed, n_steps=exp.n_steps)
+        except InputError:
+            samples = None  # this kind generates the mean only
+        if samples is not None:
+            chosen, index = pick_best(exp, samples.trajectories, queries)
+            best = (chosen, index, check_details(exp, chosen, queries))
+
+    one = _median_ms(lambda: model.generate(A_q[:1], b_q[:1]), cfg.latency_repeats)
+    rows = np.resize(np.arange(len(queries)), LATENCY_BATCH)
+    A_batch, b_batch = A_q[rows], b_q[rows]
+    batch = _median_ms(lambda: model.generate(A_batch, b_batch), max(3, cfg.latency_repeats // 4))
+
+    blocked = np.zeros(len(queries), bool)
+    for v in blocked_openings(exp, queries).values():
+        blocked |= v
+    result = Result(
+        experiment=exp.name,
+        method=method,
+        seed=seed,
+        train_source=source,
+        n_train=len(demos),
+        n_test=len(queries),
+        n_blocked=int(blocked.sum()),
+        paper=_rate(details["paper"]),
+        strict=_rate(details["strict"]),
+        best_paper=None if best is None else _rate(best[2]["paper"]),
+        best_strict=None if best is None else _rate(best[2]["strict"]),
+        train_s=train_s,
+        latency_one_ms=one,
+        latency_batch_ms=batch,
+    )
+    if cfg.out is not None:
+        _write_case(Path(cfg.out), exp, result, queries, gen, details, best)
+    return result
+
+
+def _write_case(
+    out: Path,
+    exp: Experiment,
+    result: Result,
+    queries: np.ndarray,
+    gen: Any,
+    details: dict[str, np.ndarray],
+    best: tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]] | None,
+) -> None:
+    """Trajectories, per-query success and plots of one run under `out/<exp>/<method>/seed<k>/`."""
+    from .plots import plot_attention, plot_cases
+
+    folder = out / exp.name / result.method / f"seed{result.seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    np.save(folder / "trajectories.npy", gen.trajectories)
+    np.savetxt(folder / "queries.csv", queries, delimiter=",", fmt="%.6f")
+    per_query: dict[str, Any] = {
+        "experiment": exp.name,
+        "method": result.method,
+        "seed": result.seed,
+        "columns": list(exp.columns),
+        "paper": details["paper"].tolist(),
+        "strict": details["strict"].tolist(),
+        "conditions": {k: v.tolist() for k, v in details.items() if k not in ("paper", "strict")},
+        "best_of": None,
+    }
+    title = f"{exp.name} / {result.method} / seed {result.seed}"
+    plot_cases(
+        exp,
+        gen.trajectories,
+        queries,
+        details["strict"],
+        folder / "cases.png",
+        title=f"{title}: strict {result.strict:.2f}, paper {result.paper:.2f}",
+    )
+    if gen.attention is not None:
+        plot_attention(gen.attention, exp.task.names, folder / "attention.png", title=title)
+    if best is not None:
+        chosen, index, best_details = best
+        np.save(folder / "best_of_trajectories.npy", chosen)
+        per_query["best_of"] = {
+            "index": index.tolist(),
+            "paper": best_details["paper"].tolist(),
+            "strict": best_details["strict"].tolist(),
+        }
+        plot_cases(
+            exp,
+            chosen,
+            queries,
+            best_details["strict"],
+            folder / "best_of_cases.png",
+            title=f"{title}: best of N, strict {result.best_strict:.2f}",
+        )
+    (folder / "success.json").write_text(json.dumps(per_query, indent=1))
+
+
+def run_benchmark(cfg: BenchConfig) -> list[Result]:
+    """Run every (experiment, method, seed) of `cfg`.
+
+    With `cfg.out`, each run's trajectories, per-query success and plots are written
+    under `out/<experiment>/<method>/seed<k>/`; `write_report` adds the summary.
+
+    Returns:
+        One `Result` per run, in experiment, method, seed order.
+
+    Raises:
+        ConfigError, DatasetError, InputError: Bad configuration or data.
+    """
+    from tqdm import tqdm
+
+    runs = [(e, m, s) for e in cfg.experiments for m in cfg.methods for s in cfg.seeds]
+    data: dict[str, tuple[list[Demonstration], str]] = {}
+    results = []
+    with tqdm(runs, desc="bench docker", unit="run", disable=not cfg.progress) as bar:
+        for name, method, seed in bar:
+            bar.set_postfix_str(f"{name} {method} seed {seed}")
+            exp = get_experiment(name)
+            if name not in data:
+                data[name] = _training_data(exp, cfg)
+            results.append(_run_one(exp, method, seed, *data[name], cfg))
+    return results
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    return float(np.mean(values)), float(np.std(values))
+
+
+def summarize(results: Sequence[Result]) -> list[Summary]:
+    """Aggregate results over seeds, per (experiment, method), in first-seen order."""
+    groups: dict[tuple[str, str], list[Result]] = {}
+    for r in results:
+        groups.setdefault((r.experiment, r.method), []).append(r)
+    out = []
+    for (name, method), rs in groups.items():
+        has_best = all(r.best_paper is not None for r in rs)
+        out.append(
+            Summary(
+                experiment=name,
+                method=method,
+                n_seeds=len(rs),
+                train_source=rs[0].train_source,
+                paper=_mean_std([r.paper for r in rs]),
+                strict=_mean_std([r.strict for r in rs]),
+                best_paper=_mean_std([r.best_paper for r in rs]) if has_best else None,
+                best_strict=_mean_std([r.best_strict for r in rs]) if has_best else None,
+                train_s=float(np.mean([r.train_s for r in rs])),
+                latency_one_ms=float(np.median([r.latency_one_ms for r in rs])),
+                latency_batch_ms=float(np.median([r.latency_batch_ms for r in rs])),
+            )
+        )
+    return out
+
+
+def _pm(x: tuple[float, float] | None) -> str:
+    return "–" if x is None else f"{x[0]:.2f} ± {x[1]:.2f}"
+
+
+def format_table(summaries: Sequence[Summary], best_of: int = 0) -> str:
+    """A Markdown table of summaries (success mean ± std over seeds, timings)."""
+    best = f"best-of-{best_of} paper / strict" if best_of else "best-of-N paper / strict"
+    head = [
+        "experiment",
+        "method",
+        "seeds",
+        "paper",
+        "strict",
+        best,
+        "train [s]",
+        "1 query [ms]",
+        f"{LATENCY_BATCH} queries [ms]",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in summaries:
+        both = "–" if s.best_paper is None else f"{_pm(s.best_paper)} / {_pm(s.best_strict)}"
+        cells = [
+            s.experiment,
+            s.method,
+            str(s.n_seeds),
+            _pm(s.paper),
+            _pm(s.strict),
+            both,
+            f"{s.train_s:.1f}",
+            f"{s.latency_one_ms:.2f}",
+            f"{s.latency_batch_ms:.1f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_report(
+    results: Sequence[Result], out: str | os.PathLike[str], *, command: str = "", best_of: int = 0
+) -> None:
+    """Write `results.md` (table and data sources) and `results.json` (every run) into `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = summarize(results)
+    sources = {s.experiment: s.train_source for s in summaries}
+    md = []
+    if command:
+        md += [f"`{command}`", ""]
+    md += [format_table(summaries, best_of), "", "Training data:"]
+    md += [f"- {name}: {src}" for name, src in sources.items()]
+    # The test set depends on experiment and seed only: count it once per pair.
+    blocked = {(r.experiment, r.seed): (r.n_blocked, r.n_test) for r in results}
+    notes = [f"- {e}, seed {s}: {n} of {t}" for (e, s), (n, t) in blocked.items() if n]
+    if notes:
+        md += ["", "Test queries that no trajectory can pass (the obstacle covers an opening):"]
+        md += notes
+    (out / "results.md").write_text("\n".join(md) + "\n")
+    payload = {
+        "command": command,
+        "runs": [dataclasses.asdict(r) for r in results],
+        "summary": [dataclasses.asdict(s) for s in summaries],
+    }
+    (out / "results.json").write_text(json.dumps(payload, indent=1, allow_nan=False) + "\n")

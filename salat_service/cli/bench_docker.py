@@ -1,0 +1,130 @@
+"""`salat bench docker`: success rates of the methods on the SALaT paper's docker experiments."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..bench.experiments import EXPERIMENTS
+from ..errors import ConfigError, choices
+from ..models import MODEL_KINDS
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `salat bench docker`."""
+    p = subparsers.add_parser(
+        "docker",
+        help="train and score TP-GMM, αTP-GMM, SALiT, SALaT on the docker experiments",
+        description=(
+            "Train each method on each experiment and print success rates (paper and strict "
+            "criteria, mean ± std over seeds), training time and generation latency."
+        ),
+    )
+    p.add_argument(
+        "--experiment",
+        default="all",
+        help=f"comma-separated, or all (default): {choices(EXPERIMENTS)}",
+    )
+    p.add_argument(
+        "--method", default="all", help=f"comma-separated, or all (default): {choices(MODEL_KINDS)}"
+    )
+    p.add_argument("--seeds", default="0", help="comma-separated seeds (default 0)")
+    p.add_argument(
+        "--n-test", type=int, default=100, help="test queries drawn per seed (default 100)"
+    )
+    p.add_argument(
+        "--train-data",
+        type=Path,
+        help="dataset root or one folder of the paper's format (default: the paper's human "
+        "data when present, else the synthetic demonstrator)",
+    )
+    p.add_argument(
+        "--synthetic",
+        action="store_true",
+        help="train on the synthetic demonstrator even where the paper's data is present",
+    )
+    p.add_argument("--test-queries", type=Path, help="CSV of test query rows (one experiment only)")
+    p.add_argument("--out", type=Path, help="write trajectories, success, plots, results.md here")
+    p.add_argument(
+        "--best-of",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also report best of N samples per query, for models that sample (default off)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="METHOD.FIELD=VALUE",
+        help="override a model config field, e.g. salat.flow_epochs=500 (repeatable)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _names(value: str, valid: dict[str, Any], what: str) -> tuple[str, ...]:
+    if value.strip() == "all":
+        return tuple(valid)
+    names = tuple(v.strip() for v in value.split(",") if v.strip())
+    for n in names:
+        if n not in valid:
+            raise ConfigError(f"unknown {what} {n!r}; valid: {choices(valid)}, or all")
+    return names
+
+
+def _seeds(value: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"--seeds must be comma-separated integers, got {value!r}") from None
+
+
+def _overrides(items: list[str]) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        method, dot, name = key.partition(".")
+        if not sep or not dot or not name:
+            raise ConfigError(f"--set needs METHOD.FIELD=VALUE, got {item!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out.setdefault(method, {})[name] = value
+    return out
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..bench.runner import BenchConfig, format_table, run_benchmark, summarize, write_report
+
+    cfg = BenchConfig(
+        experiments=_names(args.experiment, EXPERIMENTS, "experiment"),
+        methods=_names(args.method, MODEL_KINDS, "method"),
+        seeds=_seeds(args.seeds),
+        n_test=args.n_test,
+        train_data=args.train_data,
+        synthetic=args.synthetic,
+        test_queries=args.test_queries,
+        out=args.out,
+        best_of=args.best_of,
+        model_overrides=_overrides(args.set),
+        progress=not args.no_progress,
+    )
+    results = run_benchmark(cfg)
+    summaries = summarize(results)
+    print(format_table(summaries, cfg.best_of))
+    print("\ntraining data:")
+    for name, source in {s.experiment: s.train_source for s in summaries}.items():
+        print(f"  {name}: {source}")
+    if cfg.out is not None:
+        command = "salat " + shlex.join(sys.argv[1:]) if sys.argv[1:] else ""
+        write_report(results, cfg.out, command=command, best_of=cfg.best_of)
+        print(f"\nwrote {cfg.out}/results.md, results.json and per-run files")
+    return 0
