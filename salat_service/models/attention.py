@@ -1,0 +1,149 @@
+"""Recurrent attention over frames: which frame's trajectory to follow at each step.
+
+A bidirectional GRU reads a feature sequence `(T, F)` and a softmax over the K frames gives
+the weights `a_{t,k}`; the generated point is `y_t = Σ_k a_{t,k} · x_{k,t}`, where `x_k` is
+frame k's generated trajectory in global coordinates. It is trained with
+
+    cost = reproduction + w_e · entropy + w_d · (log K − H(time-averaged attention))
+           + w_s · smoothness
+
+(see `attention_costs`): reproduce the demonstrations, attend to one frame at a time,
+use every frame at some point, and switch gradually.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = [
+    "RecurrentAttention",
+    "attention_costs",
+    "geometry_features",
+    "mix",
+    "variance_weights",
+]
+
+# Keeps log(a) finite where a softmax underflows to 0.
+_EPS = 1e-12
+
+
+class RecurrentAttention(nn.Module):
+    """Bi-GRU + linear + softmax over frames.
+
+    Args:
+        n_features: F, input width per step.
+        n_frames: K.
+        hidden: GRU units per direction.
+    """
+
+    def __init__(self, n_features: int, n_frames: int, hidden: int = 16) -> None:
+        super().__init__()
+        self.gru = nn.GRU(n_features, hidden, batch_first=True, bidirectional=True)
+        self.head = nn.Linear(2 * hidden, n_frames)
+
+    def forward(self, features: torch.Tensor, sharpen: float = 1.0) -> torch.Tensor:
+        """Attention weights.
+
+        Args:
+            features: `(B, T, F)` input sequences.
+            sharpen: Inverse temperature β: weights ∝ a^β; 1 leaves them as trained,
+                larger values push each step towards its most attended frame.
+
+        Returns:
+            `(B, T, K)` weights, non-negative and summing to 1 over K at every step.
+        """
+        hidden, _ = self.gru(features)
+        return torch.softmax(sharpen * self.head(hidden), dim=-1)
+
+
+def mix(attention: Any, per_frame: Any) -> Any:
+    """Mix the frames' trajectories point by point.
+
+    Args:
+        attention: `(B, T, K)` weights (numpy or torch; B may be 1 to share them).
+        per_frame: `(N, K, T, D)` frames' trajectories in global coordinates [unit].
+
+    Returns:
+        `(N, T, D)` mixed trajectories [unit].
+    """
+    weighted = attention[..., None] * per_frame.swapaxes(1, 2)
+    return weighted.sum(2)
+
+
+def geometry_features(per_frame: np.ndarray, origins: np.ndarray) -> np.ndarray:
+    """Attention inputs that a rigid motion of the whole scene leaves unchanged.
+
+    At every step: the distance from each frame's generated point to each frame's
+    origin (K² values), and the distance between each pair of frames' generated points
+    (K(K−1)/2 values).
+
+    Args:
+        per_frame: `(B, K, T, D)` frames' generated trajectories in global coordinates [unit].
+        origins: `(B, K, D)` frame origins [unit].
+
+    Returns:
+        `(B, T, K² + K(K−1)/2)` distances [unit].
+    """
+    b, k, t, _ = per_frame.shape
+    pts = per_frame.swapaxes(1, 2)  # (B, T, K, D)
+    to_origins = np.linalg.norm(pts[:, :, :, None] - origins[:, None, None], axis=-1)
+    iu, ju = np.triu_indices(k, 1)
+    between = np.linalg.norm(pts[:, :, iu] - pts[:, :, ju], axis=-1)
+    return np.concatenate([to_origins.reshape(b, t, k * k), between], axis=-1)
+
+
+def variance_weights(local: np.ndarray) -> np.ndarray:
+    """Per-step weights of the reproduction cost, large where some frame is consistent.
+
+    `c_t` is the smallest over frames of the demonstrations' local variance at step t
+    (summed over coordinates), min–max normalised over time; the weight is
+    `1 / (c_t + 0.01) − 1`, clipped at 0 (the formula dips to −0.0099 at the maximum).
+
+    Args:
+        local: `(N, K, T, D)` local demonstrations [unit].
+
+    Returns:
+        `(T,)` weights in `[0, 99]`.
+    """
+    c = local.var(axis=0).sum(axis=-1).min(axis=0)
+    span = c.max() - c.min()
+    c = (c - c.min()) / span if span > 0 else np.zeros_like(c)
+    return np.maximum(1.0 / (c + 0.01) - 1.0, 0.0)
+
+
+def attention_costs(
+    attention: torch.Tensor,
+    per_frame: torch.Tensor,
+    target: torch.Tensor,
+    weights: torch.Tensor,
+) -> dict[str, torch.Tensor]:
+    """The four attention costs, each averaged over the batch.
+
+    Args:
+        attention: `(B, T, K)` weights, B = N or 1 (weights shared by all demonstrations).
+        per_frame: `(N, K, T, D)` frames' generated trajectories in each demonstration's
+            global coordinates [unit].
+        target: `(N, T, D)` demonstrations [unit].
+        weights: `(T,)` reproduction weights (`variance_weights`).
+
+    Returns:
+        `reproduction`: mean over demonstrations and steps of `w_t · |ŷ_t − y_t|²` [unit²];
+        `entropy`: mean over steps of the entropy of `a_t` [nat];
+        `diversity`: `log K − H(mean_t a_t)` [nat], 0 when all frames are used equally;
+        `smoothness`: `Σ_t |a_{t+1} − a_t|²`, so one abrupt switch between two frames costs 2.
+    """
+    k = attention.shape[-1]
+    err = (mix(attention, per_frame) - target).pow(2).sum(-1)
+    log_a = torch.log(attention + _EPS)
+    mean_a = attention.mean(dim=1)
+    return {
+        "reproduction": (err * weights).mean(),
+        "entropy": -(attention * log_a).sum(-1).mean(),
+        "diversity": math.log(k) + (mean_a * torch.log(mean_a + _EPS)).sum(-1).mean(),
+        "smoothness": attention.diff(dim=1).pow(2).sum(dim=(1, 2)).mean(),
+    }

@@ -1,0 +1,531 @@
+"""SALaT and SALiT: attention over the frames' generated trajectories, with and without flows.
+
+Both learn one generated trajectory per frame, in that frame's local coordinates, and a
+recurrent attention that mixes the frames point by point (`attention.py`):
+
+- **SALiT** takes the mean of the local demonstrations in each frame.
+- **SALaT** trains a recurrent RealNVP per frame (`flows.py`) from the local demonstrations
+  to a latent space with a Gaussian-process prior (`prior.py`), and maps the mean of the
+  demonstrations' latent trajectories back through the inverse flow. It can also sample
+  latent trajectories around that mean.
+
+For a query, each frame's local trajectory is placed with the query's frame
+(`x_k = A_k y_k + b_k`) and the attention mixes them: `y_t = Σ_k a_{t,k} x_{k,t}`.
+Everything that does not depend on the query is computed once after `fit`/`load`, so
+mean generation is a few numpy operations.
+
+Training is full-batch Adam with a cosine learning-rate decay and early stopping on the
+loss; it is deterministic for a given `seed` and thread count.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError, InputError, choices
+from ..frames import to_global
+from .attention import (
+    RecurrentAttention,
+    attention_costs,
+    geometry_features,
+    mix,
+    variance_weights,
+)
+from .base import Generation, Progress, ProgressCallback, SkillModel
+from .flows import RecurrentRealNVP
+from .prior import GPPrior
+
+__all__ = ["SALaT", "SALaTConfig", "SALiT", "SALiTConfig"]
+
+ATTENTION_INPUTS = ("means", "geometry", "means+geometry")
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+SAMPLE_SOURCES = ("empirical", "prior")
+_DIMS = (2, 3)
+
+
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(message)
+
+
+@dataclass(frozen=True)
+class SALiTConfig:
+    """Settings of a SALiT model (and the attention part of SALaT).
+
+    Attributes:
+        attention_input: What the attention network reads at each step: `"means"` (the
+            frames' mean trajectories, latent for SALaT and local for SALiT, so the weights
+            depend on time only: the paper), `"geometry"` (distances between the frames'
+            generated points and origins in the query, invariant to a rigid motion of the
+            whole scene) or `"means+geometry"`.
+        attention_hidden: GRU units per direction of the attention network.
+        attention_epochs: Most full-batch epochs of attention training.
+        attention_lr: Initial Adam learning rate of the attention (cosine decay to 1 %).
+        entropy_weight: Weight of the per-step attention entropy cost.
+        diversity_weight: Weight of `log K − H(time-averaged attention)`.
+        smoothness_weight: Weight of the attention smoothness cost.
+        sharpen: Inverse temperature applied to the attention at generation (1 = none).
+        patience: Stop a training stage after this many epochs without a relative loss
+            improvement of `tol`.
+        tol: Relative loss improvement that counts as progress.
+        dtype: Torch dtype of training, `"float32"` or `"float64"`.
+        threads: Torch threads used while training. One by default: these networks are
+            so small that a second thread only adds synchronisation, and on a shared
+            2-core machine two threads made a flow epoch 20× slower (535 ms vs 27 ms).
+        seed: Seed of the weight initialisation.
+    """
+
+    attention_input: str = "means"
+    attention_hidden: int = 16
+    attention_epochs: int = 1500
+    attention_lr: float = 1e-2
+    entropy_weight: float = 1.0
+    diversity_weight: float = 10.0
+    smoothness_weight: float = 10.0
+    sharpen: float = 1.0
+    patience: int = 100
+    tol: float = 1e-4
+    dtype: str = "float32"
+    threads: int = 1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _require(
+            self.attention_input in ATTENTION_INPUTS,
+            f"unknown attention_input {self.attention_input!r}; valid: {choices(ATTENTION_INPUTS)}",
+        )
+        _require(self.dtype in DTYPES, f"unknown dtype {self.dtype!r}; valid: {choices(DTYPES)}")
+        for name in ("attention_hidden", "attention_epochs", "patience", "threads"):
+            value = getattr(self, name)
+            _require(
+                isinstance(value, int) and value >= 1,
+                f"{name} must be a positive integer, got {value!r}",
+            )
+        for name in ("attention_lr", "sharpen"):
+            value = getattr(self, name)
+            _require(
+                isinstance(value, int | float) and math.isfinite(value) and value > 0,
+                f"{name} must be a positive number, got {value!r}",
+            )
+        for name in ("entropy_weight", "diversity_weight", "smoothness_weight", "tol"):
+            value = getattr(self, name)
+            _require(
+                isinstance(value, int | float) and math.isfinite(value) and value >= 0,
+                f"{name} must be a non-negative number, got {value!r}",
+            )
+        _require(
+            isinstance(self.seed, int) and self.seed >= 0,
+            f"seed must be a non-negative integer, got {self.seed!r}",
+        )
+
+
+@dataclass(frozen=True)
+class SALaTConfig(SALiTConfig):
+    """Settings of a SALaT model: SALiT's, and the flows', prior's and sampling's.
+
+    Attributes:
+        flow_blocks: Coupling blocks per frame's flow (the paper: 1).
+        flow_hidden: GRU units per direction of each s/t network.
+        flow_epochs: Most full-batch epochs of flow training.
+        flow_lr: Initial Adam learning rate of the flows (cosine decay to 1 %).
+        prior_length_scale: SE kernel length scale of the latent prior [time steps].
+        prior_sigma_f: SE kernel amplitude.
+        prior_noise: Variance added to the kernel's diagonal.
+        sample_source: Where `sample` draws latent deviations from the mean latent:
+            `"empirical"` (a Gaussian with the demonstrations' latent covariance) or
+            `"prior"` (the GP prior).
+        sample_scale: Factor on those deviations.
+    """
+
+    flow_blocks: int = 1
+    flow_hidden: int = 20
+    flow_epochs: int = 1000
+    flow_lr: float = 1e-2
+    prior_length_scale: float = 2.0
+    prior_sigma_f: float = 1.0
+    prior_noise: float = 0.1
+    sample_source: str = "empirical"
+    sample_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("flow_blocks", "flow_hidden", "flow_epochs"):
+            value = getattr(self, name)
+            _require(
+                isinstance(value, int) and value >= 1,
+                f"{name} must be a positive integer, got {value!r}",
+            )
+        for name in ("flow_lr", "prior_length_scale", "prior_sigma_f", "prior_noise"):
+            value = getattr(self, name)
+            _require(
+                isinstance(value, int | float) and math.isfinite(value) and value > 0,
+                f"{name} must be a positive number, got {value!r}",
+            )
+        _require(
+            self.sample_source in SAMPLE_SOURCES,
+            f"unknown sample_source {self.sample_source!r}; valid: {choices(SAMPLE_SOURCES)}",
+        )
+        _require(
+            isinstance(self.sample_scale, int | float)
+            and math.isfinite(self.sample_scale)
+            and self.sample_scale >= 0,
+            f"sample_scale must be a non-negative number, got {self.sample_scale!r}",
+        )
+
+
+@contextmanager
+def _torch_session(threads: int, seed: int) -> Iterator[None]:
+    """Seed torch's generator and set its thread count, restoring both afterwards."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _train(
+    parameters: list[torch.nn.Parameter],
+    loss_fn: Callable[[], torch.Tensor],
+    *,
+    epochs: int,
+    lr: float,
+    patience: int,
+    tol: float,
+    stage: str,
+    progress: ProgressCallback,
+) -> float:
+    """Full-batch Adam with cosine decay and early stopping; returns the final loss."""
+    opt = torch.optim.Adam(parameters, lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=0.01 * lr)
+    best, since, every, value = math.inf, 0, max(1, epochs // 100), math.nan
+    for step in range(1, epochs + 1):
+        opt.zero_grad()
+        loss = loss_fn()
+        value = loss.item()
+        if not math.isfinite(value):
+            raise InputError(
+                f"{stage} training diverged at epoch {step} (loss {value}); "
+                "check the demonstrations or lower the learning rate"
+            )
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step == 1 or value < best - tol * max(1.0, abs(best)):
+            best, since = value, 0
+        else:
+            since += 1
+        done = since >= patience or step == epochs
+        if step % every == 0 or done:
+            progress(Progress(stage, step, epochs, value))
+        if done:
+            break
+    return value
+
+
+def _standardised(x: np.ndarray) -> np.ndarray:
+    """Columns of `(T, F)` shifted and scaled to zero mean and unit spread over time."""
+    return (x - x.mean(axis=0)) / np.maximum(x.std(axis=0), 1e-6)
+
+
+class SALiT(SkillModel):
+    """SALiT: attention over the frames' mean local trajectories.
+
+    Learned state: `frame_trajectories_ (K, T, D)` [unit] each frame's local trajectory,
+    `means_features_ (T, F)` the attention's time features, the attention network.
+    """
+
+    kind: ClassVar[str] = "salit"
+    config_class: ClassVar[type] = SALiTConfig
+
+    def __init__(self, config: Any = None, **overrides: Any) -> None:
+        super().__init__(config, **overrides)
+        self.frame_trajectories_: np.ndarray | None = None
+        self.means_features_: np.ndarray | None = None
+        self.geometry_shift_: np.ndarray | None = None
+        self.geometry_scale_: np.ndarray | None = None
+        self.attention_: RecurrentAttention | None = None
+        self._table: np.ndarray | None = None
+
+    @property
+    def _dtype(self) -> torch.dtype:
+        return DTYPES[self.config.dtype]
+
+    # ------------------------------------------------------------------ training
+    def _fit(
+        self,
+        trajectories: np.ndarray,
+        local: np.ndarray,
+        A: np.ndarray,
+        b: np.ndarray,
+        progress: ProgressCallback,
+    ) -> None:
+        if self.dim_ not in _DIMS:
+            raise InputError(
+                f"{self.kind} models take trajectories of dimension 2 or 3, got D = {self.dim_}"
+            )
+        cfg = self.config
+        with _torch_session(cfg.threads, cfg.seed):
+            frame_traj, means = self._frame_trajectories(local, progress)
+            self.frame_trajectories_ = frame_traj
+            self.means_features_ = _standardised(
+                means.transpose(1, 0, 2).reshape(self.n_steps_, -1)
+            )
+            per_frame = to_global(frame_traj[None], A, b)
+            if "geometry" in cfg.attention_input:
+                geo = geometry_features(per_frame, b).reshape(-1, self._n_geometry())
+                self.geometry_shift_ = geo.mean(axis=0)
+                self.geometry_scale_ = np.maximum(geo.std(axis=0), 1e-6)
+            self.attention_ = RecurrentAttention(
+                self._n_features(), self.n_frames_, cfg.attention_hidden
+            ).to(self._dtype)
+            feats = self._torch(self._features(per_frame, b))
+            frames_t, target = self._torch(per_frame), self._torch(trajectories)
+            weights = self._torch(variance_weights(local))
+
+            def loss() -> torch.Tensor:
+                c = attention_costs(self.attention_(feats), frames_t, target, weights)
+                return (
+                    c["reproduction"]
+                    + cfg.entropy_weight * c["entropy"]
+                    + cfg.diversity_weight * c["diversity"]
+                    + cfg.smoothness_weight * c["smoothness"]
+                )
+
+            _train(
+                list(self.attention_.parameters()),
+                loss,
+                epochs=cfg.attention_epochs,
+                lr=cfg.attention_lr,
+                patience=cfg.patience,
+                tol=cfg.tol,
+                stage="attention",
+                progress=progress,
+            )
+        self._cache()
+
+    def _frame_trajectories(
+        self, local: np.ndarray, progress: ProgressCallback
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Each frame's generated local trajectory and its mean-trajectory features.
+
+        Args:
+            local: `(N, K, T, D)` local demonstrations [unit].
+            progress: Progress callback.
+
+        Returns:
+            `(K, T, D)` generated local trajectories [unit] and `(K, T, D)` the mean
+            trajectories the attention reads (here both the local mean).
+        """
+        mean = local.mean(axis=0)
+        return mean, mean
+
+    def _torch(self, x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.ascontiguousarray(x), dtype=self._dtype)
+
+    # ------------------------------------------------------------------ attention inputs
+    def _n_geometry(self) -> int:
+        k = self.n_frames_
+        return k * k + k * (k - 1) // 2
+
+    def _n_features(self) -> int:
+        n = 0
+        if "means" in self.config.attention_input:
+            n += self.means_features_.shape[1]
+        if "geometry" in self.config.attention_input:
+            n += self._n_geometry()
+        return n
+
+    def _features(self, per_frame: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Attention inputs `(B, T, F)`; B = 1 when they do not depend on the query."""
+        use = self.config.attention_input
+        batch = len(per_frame) if "geometry" in use else 1
+        parts = []
+        if "means" in use:
+            parts.append(
+                np.broadcast_to(self.means_features_, (batch, *self.means_features_.shape))
+            )
+        if "geometry" in use:
+            geo = geometry_features(per_frame, b)
+            parts.append((geo - self.geometry_shift_) / self.geometry_scale_)
+        return np.concatenate(parts, axis=-1)
+
+    def _attention(self, per_frame: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """`(B, T, K)` weights for the frames' global trajectories `(B, K, T, D)`."""
+        if self._table is not None:
+            return np.broadcast_to(self._table, (len(per_frame), *self._table.shape)).copy()
+        with torch.no_grad():
+            a = self.attention_(self._torch(self._features(per_frame, b)), self.config.sharpen)
+        return a.double().numpy()
+
+    def _cache(self) -> None:
+        """Precompute what does not depend on the query."""
+        self._table = None
+        if self.config.attention_input == "means":
+            with torch.no_grad():
+                feats = self._torch(self.means_features_[None])
+                self._table = self.attention_(feats, self.config.sharpen)[0].double().numpy()
+
+    # ------------------------------------------------------------------ generation
+    def _generate(self, A: np.ndarray, b: np.ndarray) -> Generation:
+        per_frame = to_global(self.frame_trajectories_[None], A, b)
+        a = self._attention(per_frame, b)
+        return Generation(mix(a, per_frame), a, per_frame)
+
+    # ------------------------------------------------------------------ state
+    def _arrays(self) -> dict[str, np.ndarray]:
+        arrays = {
+            "frame_trajectories": self.frame_trajectories_,
+            "means_features": self.means_features_,
+        }
+        if self.geometry_scale_ is not None:
+            arrays["geometry_shift"] = self.geometry_shift_
+            arrays["geometry_scale"] = self.geometry_scale_
+        arrays.update(_module_arrays("attention", self.attention_))
+        return arrays
+
+    def _set_state(self, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        self.frame_trajectories_ = arrays["frame_trajectories"]
+        self.means_features_ = arrays["means_features"]
+        self.geometry_shift_ = arrays.get("geometry_shift")
+        self.geometry_scale_ = arrays.get("geometry_scale")
+        if "geometry" in self.config.attention_input and self.geometry_scale_ is None:
+            raise KeyError("geometry_scale")
+        self.attention_ = RecurrentAttention(
+            self._n_features(), self.n_frames_, self.config.attention_hidden
+        ).to(self._dtype)
+        _load_module("attention", self.attention_, arrays)
+        self._cache()
+
+
+class SALaT(SALiT):
+    """SALaT: attention over the frames' trajectories generated by recurrent RealNVPs.
+
+    Learned state beyond SALiT's: the flows, `latents_ (N, K, T, D)` the demonstrations'
+    latent trajectories and `latent_mean_ (K, T, D)` their mean.
+    """
+
+    kind: ClassVar[str] = "salat"
+    config_class: ClassVar[type] = SALaTConfig
+
+    def __init__(self, config: Any = None, **overrides: Any) -> None:
+        super().__init__(config, **overrides)
+        self.flow_: RecurrentRealNVP | None = None
+        self.latents_: np.ndarray | None = None
+        self.latent_mean_: np.ndarray | None = None
+
+    def _new_flow(self) -> RecurrentRealNVP:
+        cfg = self.config
+        return RecurrentRealNVP(self.n_frames_, self.dim_, cfg.flow_hidden, cfg.flow_blocks).to(
+            self._dtype
+        )
+
+    def _prior(self) -> GPPrior:
+        """The latent prior, in float64 (`.to` a training dtype where needed)."""
+        cfg = self.config
+        return GPPrior(self.n_steps_, cfg.prior_length_scale, cfg.prior_sigma_f, cfg.prior_noise)
+
+    def _frame_trajectories(
+        self, local: np.ndarray, progress: ProgressCallback
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Train the flows; inverse of the mean latent, and the mean latent itself.
+
+        The loss is the negative log-likelihood of the demonstrations under each frame's
+        flow, `−log p(z) − log|det ∂z/∂y|`, summed over time steps, coordinates and frames,
+        averaged over demonstrations and divided by `T · D`: a per-number figure whose
+        size does not depend on T or D, so one learning rate suits every skill. The frames'
+        flows share no weights, so training them together is training each alone.
+        """
+        cfg = self.config
+        self.flow_ = self._new_flow()
+        prior = self._prior().to(self._dtype)
+        y = self._torch(local)
+        with torch.no_grad():
+            self.flow_.set_standardisation(y)
+        scale = 1.0 / (self.n_steps_ * self.dim_)
+
+        def loss() -> torch.Tensor:
+            z, logdet = self.flow_(y)
+            return -(prior.log_prob(z) + logdet).mean(dim=0).sum() * scale
+
+        _train(
+            list(self.flow_.parameters()),
+            loss,
+            epochs=cfg.flow_epochs,
+            lr=cfg.flow_lr,
+            patience=cfg.patience,
+            tol=cfg.tol,
+            stage="flow",
+            progress=progress,
+        )
+        with torch.no_grad():
+            z, _ = self.flow_(y)
+            self.latents_ = z.double().numpy()
+            self.latent_mean_ = self.latents_.mean(axis=0)
+            frame_traj = self.flow_.inverse(z.mean(dim=0, keepdim=True))[0].double().numpy()
+        return frame_traj, self.latent_mean_
+
+    def _sample(self, A: np.ndarray, b: np.ndarray, n_samples: int, seed: int) -> Generation:
+        """Latent trajectories around the mean, through the inverse flows, then mixed."""
+        cfg = self.config
+        k, t, d = self.latent_mean_.shape
+        rng = np.random.default_rng(seed)
+        if cfg.sample_source == "prior":
+            chol = self._prior().chol.numpy()
+            eps = chol @ rng.standard_normal((n_samples, k, t, d))
+        else:
+            dev = self.latents_ - self.latent_mean_
+            coef = rng.standard_normal((n_samples, k, len(dev)))
+            eps = np.einsum("skn,nktd->sktd", coef, dev) / math.sqrt(max(len(dev) - 1, 1))
+        z = self.latent_mean_ + cfg.sample_scale * eps
+        with torch.no_grad():
+            local = self.flow_.inverse(self._torch(z)).double().numpy()
+        m = len(A)
+        per_frame = to_global(
+            np.broadcast_to(local, (m, *local.shape)).reshape(m * n_samples, k, t, d),
+            np.repeat(A, n_samples, axis=0),
+            np.repeat(b, n_samples, axis=0),
+        )
+        a = self._attention(per_frame, np.repeat(b, n_samples, axis=0))
+        y = mix(a, per_frame)
+        return Generation(
+            y.reshape(m, n_samples, t, d),
+            a.reshape(m, n_samples, t, k),
+            per_frame.reshape(m, n_samples, k, t, d),
+        )
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        arrays = super()._arrays()
+        arrays["latents"] = self.latents_
+        arrays["latent_mean"] = self.latent_mean_
+        arrays.update(_module_arrays("flow", self.flow_))
+        return arrays
+
+    def _set_state(self, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        self.latents_ = arrays["latents"]
+        self.latent_mean_ = arrays["latent_mean"]
+        self.flow_ = self._new_flow()
+        _load_module("flow", self.flow_, arrays)
+        super()._set_state(state, arrays)
+
+
+def _module_arrays(prefix: str, module: torch.nn.Module) -> dict[str, np.ndarray]:
+    return {f"{prefix}.{k}": v.detach().numpy() for k, v in module.state_dict().items()}
+
+
+def _load_module(prefix: str, module: torch.nn.Module, arrays: dict[str, np.ndarray]) -> None:
+    """Load `prefix.*` arrays into `module`; a missing or extra array raises `KeyError`."""
+    own = {k[len(prefix) + 1 :]: v for k, v in arrays.items() if k.startswith(prefix + ".")}
+    try:
+        module.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in own.items()})
+    except RuntimeError as exc:  # torch reports shape or key mismatches this way
+        raise KeyError(str(exc)) from exc

@@ -1,0 +1,108 @@
+"""The recurrent RealNVP: exact inverse, log-determinant, gradients, independent frames."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from salat_service.errors import ConfigError
+from salat_service.models.flows import GroupedBiGRU, RecurrentRealNVP
+
+CASES = [(dim, blocks) for dim in (2, 3) for blocks in (1, 2, 3)]
+
+
+def _random_flow(dim: int, blocks: int, n_frames: int = 2, seed: int = 0) -> RecurrentRealNVP:
+    """A float64 flow with every weight random (not the near-identity initialisation)."""
+    torch.manual_seed(seed)
+    flow = RecurrentRealNVP(n_frames, dim, hidden=5, n_blocks=blocks).double()
+    with torch.no_grad():
+        for p in flow.parameters():
+            p.copy_(0.5 * torch.randn_like(p))
+        flow.shift.copy_(torch.randn(n_frames, dim))
+        flow.scale.copy_(torch.rand(n_frames, dim) + 0.5)
+    return flow
+
+
+@pytest.mark.parametrize(("dim", "blocks"), CASES)
+def test_inverse_undoes_forward(dim: int, blocks: int) -> None:
+    flow = _random_flow(dim, blocks)
+    y = 3.0 * torch.randn(6, 2, 11, dim, dtype=torch.float64)
+    with torch.no_grad():
+        z, _ = flow(y)
+        back = flow.inverse(z)
+    assert not torch.allclose(z, y, atol=1e-3)  # the flow does transform
+    torch.testing.assert_close(back, y, atol=1e-10, rtol=0.0)
+    torch.testing.assert_close(flow(flow.inverse(y))[0], y, atol=1e-10, rtol=0.0)
+
+
+@pytest.mark.parametrize(("dim", "blocks"), CASES)
+def test_log_det_matches_autograd_jacobian(dim: int, blocks: int) -> None:
+    flow = _random_flow(dim, blocks, n_frames=2)
+    n_steps = 4
+    y = torch.randn(1, 2, n_steps, dim, dtype=torch.float64)
+    _, logdet = flow(y)
+    jac = torch.autograd.functional.jacobian(lambda v: flow(v)[0], y)
+    size = n_steps * dim
+    jac = jac.reshape(2, size, 2, size)
+    for k in range(2):
+        sign, expected = torch.linalg.slogdet(jac[k, :, k, :])
+        assert sign > 0
+        torch.testing.assert_close(logdet[0, k], expected, atol=1e-9, rtol=1e-9)
+        # A frame's latents never depend on another frame's points.
+        assert torch.count_nonzero(jac[k, :, 1 - k, :]) == 0
+
+
+@pytest.mark.parametrize(("dim", "blocks"), CASES)
+def test_gradients_reach_every_parameter(dim: int, blocks: int) -> None:
+    torch.manual_seed(1)
+    flow = RecurrentRealNVP(3, dim, hidden=4, n_blocks=blocks)  # the training initialisation
+    z, logdet = flow(torch.randn(5, 3, 7, dim))
+    (z.pow(2).sum() - logdet.sum()).backward()
+    for name, p in flow.named_parameters():
+        assert p.grad is not None, name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_grouped_gru_equals_separate_networks() -> None:
+    torch.manual_seed(2)
+    groups, n_in, hidden, n_out = 3, 2, 4, 5
+    net = GroupedBiGRU(groups, n_in, hidden, n_out, head_scale=0.5).double()
+    x = torch.randn(4, 9, groups, n_in, dtype=torch.float64)
+    out = net(x)
+    for g in range(groups):
+        gru = nn.GRU(n_in, hidden, batch_first=True, bidirectional=True).double()
+        with torch.no_grad():
+            for d, suffix in enumerate(("", "_reverse")):
+                getattr(gru, f"weight_ih_l0{suffix}").copy_(net.weight_ih[d, g].reshape(-1, n_in))
+                getattr(gru, f"weight_hh_l0{suffix}").copy_(net.weight_hh[d, g].reshape(-1, hidden))
+                getattr(gru, f"bias_ih_l0{suffix}").copy_(net.bias_ih[d, g].reshape(-1))
+                getattr(gru, f"bias_hh_l0{suffix}").copy_(net.bias_hh[d, g].reshape(-1))
+        hidden_states, _ = gru(x[:, :, g])
+        expected = hidden_states @ net.head_weight[g] + net.head_bias[g]
+        torch.testing.assert_close(out[:, :, g], expected, atol=1e-12, rtol=0.0)
+
+
+def test_scale_and_shift_see_the_whole_sequence() -> None:
+    flow = _random_flow(2, 1)
+    y = torch.randn(1, 2, 10, 2, dtype=torch.float64)
+    later = y.clone()
+    later[0, :, -1] += 1.0
+    with torch.no_grad():
+        # The bidirectional networks let the last step change the first step's latent.
+        assert not torch.allclose(flow(y)[0][0, :, 0], flow(later)[0][0, :, 0])
+
+
+def test_standardisation_gives_unit_spread() -> None:
+    flow = RecurrentRealNVP(2, 2)
+    y = torch.randn(20, 2, 15, 2) * torch.tensor([3.0, 0.2]) + torch.tensor([10.0, -4.0])
+    with torch.no_grad():
+        flow.set_standardisation(y)
+        h = (y - flow.shift[:, None]) / flow.scale[:, None]
+    torch.testing.assert_close(h.mean(dim=(0, 2)), torch.zeros(2, 2), atol=1e-5, rtol=0)
+    torch.testing.assert_close(h.std(dim=(0, 2)), torch.ones(2, 2), atol=1e-5, rtol=0)
+
+
+def test_one_dimensional_points_are_refused() -> None:
+    with pytest.raises(ConfigError, match="D >= 2"):
+        RecurrentRealNVP(2, 1)
