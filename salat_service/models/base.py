@@ -79,7 +79,13 @@ class Generation:
 
 
 def _check_trajectories(trajectories: Any) -> np.ndarray:
-    x = np.asarray(trajectories, dtype=float)
+    try:
+        x = np.asarray(trajectories, dtype=float)
+    except ValueError as exc:  # ragged: demonstrations of different lengths
+        raise InputError(
+            "trajectories must form one (N, T, D) array; resample demonstrations of "
+            f"different lengths to one T first (demos.stack_demos): {exc}"
+        ) from None
     if x.ndim != 3 or x.shape[1] < 2:
         raise InputError(f"trajectories must have shape (N, T >= 2, D), got {x.shape}")
     bad = np.argwhere(~np.isfinite(x))
