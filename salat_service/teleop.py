@@ -299,9 +299,18 @@ class TeleopService:
                 log.exception("teleop worker")
                 if item is not None and item[0] == "control":
                     self._reply_err(item[1], WireError(ErrorCode.INTERNAL, "teleop worker error"))
-        for _, query, *_ in self._deferred:
-            self._reply_err(query, WireError(ErrorCode.INTERNAL, "server shutting down"))
+        # Nothing waiting goes unanswered: deferred ends and queued control queries.
+        pending = [query for _, query, *_ in self._deferred]
         self._deferred = []
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if item[0] == "control":
+                pending.append(item[1])
+        for query in pending:
+            self._reply_err(query, WireError(ErrorCode.OVERLOADED, "server shutting down"))
 
     def _split(self, key: str, control: bool) -> tuple[str, str]:
         rest = (
@@ -371,7 +380,7 @@ class TeleopService:
                     # Samples published before the end may still be in the queue's wake.
                     self._deferred.append((now + self.end_grace, query, skill, session_id, end))
                     return
-                self._finish(query, skill, session_id, end)
+                self._answer_end(query, skill, session_id, end)
             elif op == "abort":
                 _check_fields(msg, "abort", ())
                 self._reply(query, self._abort(skill, session_id))
@@ -379,22 +388,31 @@ class TeleopService:
                 raise _bad(f"op must be one of abort, begin, end; got {op!r:.40}")
         except WireError as exc:
             self._reply_err(query, exc)
-        except SalatError as exc:
+        except InputError as exc:
             self._reply_err(query, _bad(str(exc)))
 
     def _retry_deferred(self, now: float) -> None:
-        waiting = []
-        for deadline, query, skill, session_id, end in self._deferred:
+        due, waiting = [], []
+        for item in self._deferred:
+            deadline, _, skill, session_id, end = item
             assembler = self.table.get(skill, session_id)
             ready = assembler is None or assembler.max_seq >= (end.last_seq or 0)
-            if ready or now >= deadline:
-                try:
-                    self._finish(query, skill, session_id, end)
-                except WireError as exc:
-                    self._reply_err(query, exc)
-            else:
-                waiting.append((deadline, query, skill, session_id, end))
+            (due if ready or now >= deadline else waiting).append(item)
         self._deferred = waiting
+        for _, query, skill, session_id, end in due:
+            self._answer_end(query, skill, session_id, end)
+
+    def _answer_end(self, query: zenoh.Query, skill: str, session_id: str, end: _End) -> None:
+        """Finish a session and answer its `end`; every failure becomes `reply_err`."""
+        try:
+            self._finish(query, skill, session_id, end)
+        except WireError as exc:
+            self._reply_err(query, exc)
+        except InputError as exc:
+            self._reply_err(query, _bad(str(exc)))
+        except Exception:
+            log.exception("teleop: ending session %s of %s", session_id, skill)
+            self._reply_err(query, WireError(ErrorCode.INTERNAL, "could not store the session"))
 
     def _begin(self, skill: str, session_id: str, msg: Mapping[str, Any], now: float) -> dict:
         try:

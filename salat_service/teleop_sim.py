@@ -26,7 +26,16 @@ from .network import DEFAULT_ENDPOINT, session_config
 from .teleop import Station
 from .wire import Keys, WireError
 
-__all__ = ["Faults", "ReplayResult", "SimOptions", "replay", "simulate", "stream_of"]
+__all__ = [
+    "Faults",
+    "IngestFigures",
+    "ReplayResult",
+    "SimOptions",
+    "measure_ingest",
+    "replay",
+    "simulate",
+    "stream_of",
+]
 
 
 @dataclass(frozen=True)
@@ -321,3 +330,139 @@ def simulate(
         if isinstance(r, BaseException):
             raise r
     return results  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class IngestFigures:
+    """What `measure_ingest` measured.
+
+    Attributes:
+        stations: Stations streaming at once.
+        rate: Real-time rate of each station [Hz].
+        realtime_samples: Samples sent in the real-time phase.
+        realtime_lost: Of those, lost or refused.
+        server_cpu: Server process CPU during the real-time phase [fraction of one core].
+        burst_samples: Samples sent as fast as the stations could in the burst phase.
+        burst_lost: Of those, lost or refused.
+        burst_rate: Samples the server took per second of wall time in the burst phase.
+    """
+
+    stations: int
+    rate: float
+    realtime_samples: int
+    realtime_lost: int
+    server_cpu: float
+    burst_samples: int
+    burst_lost: int
+    burst_rate: float
+
+
+def _teleop_server(data_dir: str, endpoint: str, conn: Any) -> None:
+    """A teleop-only server process for `measure_ingest` (answers `cpu` on its pipe)."""
+    from .skills import load_skills
+    from .store import DemoStore
+    from .teleop import TeleopService
+
+    specs = load_skills()
+
+    def spec(name: str) -> Any:
+        if name not in specs:
+            raise ConfigError(f"unknown skill {name!r}; skills: {choices(specs)}")
+        return specs[name]
+
+    with (
+        DemoStore(data_dir) as store,
+        zenoh.open(session_config(listen=[endpoint])) as session,
+        TeleopService(session, spec, store),
+    ):
+        conn.send("ready")
+        while (command := conn.recv()) != "stop":
+            if command == "cpu":
+                conn.send(time.process_time())
+
+
+def measure_ingest(
+    *,
+    stations: int = 4,
+    rate: float = 500.0,
+    duration: float = 10.0,
+    burst: int = 20_000,
+    skill: str = "docker",
+    port: int = 7461,
+) -> IngestFigures:
+    """Measure one teleop server process: CPU at real-time rates, then its burst intake.
+
+    Phase 1: `stations` stations stream `duration` seconds at `rate` each, in real time;
+    the server's CPU time over the phase's wall time is its cost. Phase 2: the same
+    stations each send `burst` samples as fast as they can; samples taken per second of
+    wall time (begin of the first to the answer of the last `end`) is the intake. On 2
+    cores the stations compete with the server, so this is a lower bound.
+
+    Args:
+        stations: Stations at once.
+        rate: Real-time rate [Hz].
+        duration: Real-time phase length [s].
+        burst: Samples per station in the burst phase.
+        skill: A shipped skill to stream.
+        port: Loopback port of the server.
+    """
+    import multiprocessing
+    import tempfile
+
+    from .library import training_demos
+    from .skills import load_skills
+
+    demos, _ = training_demos(load_skills()[skill])
+    endpoint = f"tcp/127.0.0.1:{port}"
+    ctx = multiprocessing.get_context("spawn")  # never fork a process that holds Zenoh
+    with tempfile.TemporaryDirectory(prefix="salat-bench-teleop-") as data_dir:
+        ours, theirs = ctx.Pipe()
+        server = ctx.Process(target=_teleop_server, args=(data_dir, endpoint, theirs))
+        server.start()
+        try:
+            if not ours.poll(60) or ours.recv() != "ready":
+                raise ConfigError("the teleop server process did not start")
+            common = {"skill": skill, "connect": (endpoint,), "parallel": stations}
+            time.sleep(0.2)
+            ours.send("cpu")
+            cpu0, wall0 = ours.recv(), time.perf_counter()
+            live = simulate(
+                SimOptions(sessions=stations, rate=rate, duration=duration, **common), demos
+            )
+            ours.send("cpu")
+            cpu1, wall1 = ours.recv(), time.perf_counter()
+            start = time.perf_counter()
+            fast = simulate(
+                SimOptions(
+                    sessions=stations,
+                    rate=rate,
+                    duration=(burst - 1) / rate,
+                    realtime=False,
+                    **common,
+                ),
+                demos,
+            )
+            burst_wall = time.perf_counter() - start
+        finally:
+            ours.send("stop")
+            server.join(10)
+            if server.is_alive():
+                server.kill()
+
+    def taken(results: list[ReplayResult]) -> tuple[int, int]:
+        sent = sum(r.samples for r in results)
+        ok = sum(r.answer["summary"]["samples"] for r in results if r.status == "accepted")
+        return sent, sent - ok
+
+    live_sent, live_lost = taken(live)
+    burst_sent, burst_lost = taken(fast)
+    return IngestFigures(
+        stations=stations,
+        rate=rate,
+        realtime_samples=live_sent,
+        realtime_lost=live_lost,
+        server_cpu=(cpu1 - cpu0) / (wall1 - wall0),
+        burst_samples=burst_sent,
+        burst_lost=burst_lost,
+        burst_rate=(burst_sent - burst_lost) / burst_wall,
+    )

@@ -20,7 +20,7 @@ from salat_service.network import session_config
 from salat_service.skills import load_skills
 from salat_service.store import DemoStore
 from salat_service.teleop import Station, TeleopService, ingest_config_for
-from salat_service.teleop_sim import Faults, replay, stream_of
+from salat_service.teleop_sim import Faults, measure_ingest, replay, stream_of
 from salat_service.wire import ErrorCode, Keys, WireError, pack, unpack
 
 DEMOS = line_demos(6)  # frames start, goal (pose2d), like the shipped `docker` skill
@@ -295,3 +295,10 @@ def test_sigkill_mid_stream_keeps_every_acknowledged_demo_and_reports_the_cut_se
             rec = store.get(acked[f"ok{i}"])
             np.testing.assert_allclose(rec.raw.pose, stream_of(DEMOS[i], 500.0, 0.2)[1])
         assert store.session("docker", "cut").status == "lost"
+
+
+def test_ingest_bench_runs_a_server_process_and_loses_nothing() -> None:
+    f = measure_ingest(stations=2, rate=500.0, duration=0.3, burst=300, port=free_port())
+    assert (f.realtime_samples, f.realtime_lost) == (2 * 151, 0)
+    assert (f.burst_samples, f.burst_lost) == (600, 0)
+    assert f.server_cpu > 0 and f.burst_rate > 0
