@@ -259,9 +259,9 @@ class SessionAssembler:
         if self._seq:
             if (j is None) != (self._joints is None):
                 raise _Malformed("joints must come with every sample or with none")
-            if j is not None and j.shape != self._joints[0].shape:  # type: ignore[index]
+            if self._joints and j is not None and j.shape != self._joints[0].shape:
                 raise _Malformed(
-                    f"joints have shape {j.shape}, earlier samples {self._joints[0].shape}"  # type: ignore[index]
+                    f"joints have shape {j.shape}, earlier samples {self._joints[0].shape}"
                 )
         return p, j
 

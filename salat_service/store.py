@@ -62,6 +62,8 @@ SCHEMA_VERSION = 1
 SESSION_STATES = ("open", "committed", "discarded", "refused", "aborted", "timed_out", "lost")
 _CLOSED_STATES = ("discarded", "refused", "aborted", "timed_out")
 
+_SESSION_COLUMNS = "skill, session_id, status, opened_at, closed_at, demo_id, reason"
+
 # The only dtypes the store writes, so reading never interprets foreign bytes.
 _DTYPES = {"<f8": np.float64, "<i8": np.int64}
 
@@ -412,21 +414,24 @@ class DemoStore:
         """
         with self._write() as db:
             row = db.execute(
-                "SELECT status FROM sessions WHERE skill = ? AND session_id = ?",
+                f"SELECT {_SESSION_COLUMNS} FROM sessions WHERE skill = ? AND session_id = ?",
                 (skill, session_id),
             ).fetchone()
-            if row is not None and row[0] != "open":
-                raise InputError(
-                    f"session {session_id!r} of skill {skill!r} has already ended ({row[0]}); "
-                    "use a new session id"
-                )
-            if row is None:
-                db.execute(
-                    "INSERT INTO sessions (skill, session_id, status, robot, operator, device, "
-                    "opened_at) VALUES (?, ?, 'open', ?, ?, ?, ?)",
-                    (skill, session_id, robot, operator, device, time.time()),
-                )
-        return self.session(skill, session_id)  # type: ignore[return-value]
+            if row is not None:
+                info = SessionInfo(*row)
+                if info.status != "open":
+                    raise InputError(
+                        f"session {session_id!r} of skill {skill!r} has already ended "
+                        f"({info.status}); use a new session id"
+                    )
+                return info
+            now = time.time()
+            db.execute(
+                "INSERT INTO sessions (skill, session_id, status, robot, operator, device, "
+                "opened_at) VALUES (?, ?, 'open', ?, ?, ?, ?)",
+                (skill, session_id, robot, operator, device, now),
+            )
+        return SessionInfo(skill, session_id, "open", now, None, None, "")
 
     def close_session(self, skill: str, session_id: str, status: str, reason: str = "") -> None:
         """Close an open session without a demonstration.
@@ -454,17 +459,14 @@ class DemoStore:
     def session(self, skill: str, session_id: str) -> SessionInfo | None:
         """The stored state of a session, `None` if the store never heard of it."""
         rows = self._read(
-            "SELECT skill, session_id, status, opened_at, closed_at, demo_id, reason "
-            "FROM sessions WHERE skill = ? AND session_id = ?",
+            f"SELECT {_SESSION_COLUMNS} FROM sessions WHERE skill = ? AND session_id = ?",
             (skill, session_id),
         )
         return SessionInfo(*rows[0]) if rows else None
 
     def sessions(self, status: str | None = None) -> list[SessionInfo]:
         """All sessions, oldest first, optionally only those of one status."""
-        sql = (
-            "SELECT skill, session_id, status, opened_at, closed_at, demo_id, reason FROM sessions"
-        )
+        sql = f"SELECT {_SESSION_COLUMNS} FROM sessions"
         args: tuple[Any, ...] = ()
         if status is not None:
             sql, args = sql + " WHERE status = ?", (status,)
@@ -481,22 +483,28 @@ class DemoStore:
         Returns:
             The sessions just marked lost.
         """
+        reason = "the server stopped before the session ended"
+        now = time.time()
         with self._write() as db:
-            open_rows = db.execute(
-                "SELECT skill, session_id FROM sessions WHERE status = 'open'"
+            rows = db.execute(
+                f"SELECT {_SESSION_COLUMNS} FROM sessions WHERE status = 'open' ORDER BY opened_at"
             ).fetchall()
             db.execute(
-                "UPDATE sessions SET status = 'lost', closed_at = ?, "
-                "reason = 'the server stopped before the session ended' WHERE status = 'open'",
-                (time.time(),),
+                "UPDATE sessions SET status = 'lost', closed_at = ?, reason = ? "
+                "WHERE status = 'open'",
+                (now, reason),
             )
             broken = db.execute("DELETE FROM demos WHERE complete = 0").rowcount
         if broken:
             log.warning("%s: removed %d incomplete demonstration rows", self.path, broken)
-        lost = [self.session(s, sid) for s, sid in open_rows]
-        for info in lost:
-            log.warning("session %s of skill %s was lost", info.session_id, info.skill)  # type: ignore[union-attr]
-        return lost  # type: ignore[return-value]
+        lost = []
+        for row in rows:
+            info = SessionInfo(*row)
+            lost.append(
+                SessionInfo(info.skill, info.session_id, "lost", info.opened_at, now, None, reason)
+            )
+            log.warning("session %s of skill %s was lost", info.session_id, info.skill)
+        return lost
 
     # -- demonstrations -------------------------------------------------------------------
 
