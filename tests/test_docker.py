@@ -6,6 +6,7 @@ import pytest
 
 from salat_service.bench import EXPERIMENTS, check, check_details, default_data_root
 from salat_service.bench.dataset import load_demo_folder
+from salat_service.bench.docker import blocked_openings
 from salat_service.bench.queries import sample_queries
 from salat_service.demos import stack_demos
 from salat_service.errors import ConfigError, InputError
@@ -273,3 +274,13 @@ def test_vectorised_matches_reference(name: str) -> None:
     # The random cases must exercise both outcomes for the comparison to mean anything.
     for key in ("clear", "paper", "strict"):
         assert 0 < d[key].sum() < len(q), key
+
+
+def test_blocked_openings_need_the_whole_mouth_covered() -> None:
+    # Start slot mouth: x = 2.4, |y| <= 0.9 from the origin (0, 0), facing +x.
+    covered = [0.0, 0.0, 0.0, 30.0, 0.0, np.pi, 6.8, 0.0]  # both mouth corners 4.49 away
+    partly = [0.0, 0.0, 0.0, 30.0, 0.0, np.pi, 6.8, -0.5]  # the upper corner 4.62 away
+    b = blocked_openings("docker_obstacle", np.array([covered, partly]))
+    assert b["start docker's slot"].tolist() == [True, False]
+    assert not b["goal docker's slot"].any()
+    assert blocked_openings("docker", DOCKER_Q) == {}

@@ -176,6 +176,8 @@ def test_cli(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "| docker | tpgmm | 1 |" in out and "synthetic" in out
-    assert (tmp_path / "results.md").is_file()
+    md = (tmp_path / "results.md").read_text()
+    assert md.startswith("`salat bench docker --experiment docker --method tpgmm --seeds 0 ")
+    assert "--set tpgmm.n_components=3" in md.splitlines()[0]
     assert main(["bench", "docker", "--method", "tpgmm,nope", "--no-progress"]) == 2
     assert "unknown method 'nope'" in capsys.readouterr().err

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -101,6 +100,26 @@ def _overrides(items: list[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _command(args: argparse.Namespace) -> str:
+    """The command line that reproduces this run, from the parsed options."""
+    words = ["salat", "bench", "docker", "--experiment", args.experiment, "--method", args.method]
+    words += ["--seeds", args.seeds]
+    if args.test_queries is not None:
+        words += ["--test-queries", str(args.test_queries)]
+    else:
+        words += ["--n-test", str(args.n_test)]
+    if args.train_data is not None:
+        words += ["--train-data", str(args.train_data)]
+    if args.synthetic:
+        words.append("--synthetic")
+    if args.best_of:
+        words += ["--best-of", str(args.best_of)]
+    for item in args.set:
+        words += ["--set", item]
+    words += ["--out", str(args.out)]
+    return shlex.join(words)
+
+
 def _run(args: argparse.Namespace) -> int:
     from ..bench.runner import BenchConfig, format_table, run_benchmark, summarize, write_report
 
@@ -124,7 +143,6 @@ def _run(args: argparse.Namespace) -> int:
     for name, source in {s.experiment: s.train_source for s in summaries}.items():
         print(f"  {name}: {source}")
     if cfg.out is not None:
-        command = "salat " + shlex.join(sys.argv[1:]) if sys.argv[1:] else ""
-        write_report(results, cfg.out, command=command, best_of=cfg.best_of)
+        write_report(results, cfg.out, command=_command(args), best_of=cfg.best_of)
         print(f"\nwrote {cfg.out}/results.md, results.json and per-run files")
     return 0
