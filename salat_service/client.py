@@ -16,6 +16,7 @@ raises `no_server`.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -37,9 +38,11 @@ from .wire import (
 
 __all__ = ["SkillClient"]
 
+_ENCODING = zenoh.Encoding(ENCODING)
+
 
 class SkillClient:
-    """Queries a skill server.
+    """Queries a skill server; one client may be shared by several threads.
 
     Either give an open session (the client then neither opens nor closes one), or let
     the client open its own from `config` or `connect` (a `client`-mode session, multicast
@@ -78,6 +81,8 @@ class SkillClient:
                     ErrorCode.NO_SERVER, f"cannot open a Zenoh session: {exc}"
                 ) from None
         self.session = session
+        self._queriers: dict[str, zenoh.Querier] = {}
+        self._lock = threading.Lock()
 
     def __enter__(self) -> SkillClient:
         return self
@@ -86,9 +91,13 @@ class SkillClient:
         self.close()
 
     def close(self) -> None:
-        """Close the session if the client opened it."""
-        if self._owned and not self.session.is_closed():
-            self.session.close()
+        """Undeclare the client's queriers; close the session if the client opened it."""
+        if not self.session.is_closed():
+            for querier in self._queriers.values():
+                querier.undeclare()
+            if self._owned:
+                self.session.close()
+        self._queriers.clear()
 
     # ------------------------------------------------------------------ calls
     def skills(self) -> list[dict[str, Any]]:
@@ -154,12 +163,16 @@ class SkillClient:
         return self._get(key, payload)
 
     def _get(self, key: str, payload: bytes | None = None) -> dict[str, Any]:
-        replies = self.session.get(
-            key,
-            payload=payload,
-            encoding=ENCODING if payload is not None else None,
-            timeout=self.timeout,
-        )
+        # A declared querier per key: a bare `session.get` declares one on every call,
+        # which costs about as much as the loopback round trip itself.
+        querier = self._queriers.get(key)
+        if querier is None:
+            with self._lock:
+                querier = self._queriers.get(key)
+                if querier is None:
+                    querier = self.session.declare_querier(key, timeout=self.timeout)
+                    self._queriers[key] = querier
+        replies = querier.get(payload=payload, encoding=_ENCODING if payload is not None else None)
         for reply in replies:
             if reply.ok is not None:
                 return unpack(reply.ok.payload.to_bytes(), max_bytes=1 << 31)

@@ -350,7 +350,10 @@ def serve(options: ServeOptions, stop: threading.Event) -> None:
         connect=options.connect,
         config_file=options.config_file,
     )
-    with SkillServer(SkillService(library), zconf, options.server) as server:
+    service = SkillService(library)
+    for name in service.robots.names:  # load now, not on a robot's first query
+        service.robots.get(name)
+    with SkillServer(service, zconf, options.server) as server:
         where = ", ".join(listen or options.connect) or options.config_file
         log.info(
             "server %s: %d skills (%s) on %s, data in %s",

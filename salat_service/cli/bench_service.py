@@ -1,0 +1,317 @@
+"""`salat bench service`: query latency in-process vs through Zenoh, and throughput.
+
+One run, side by side on this machine: the same `SkillService.generate` called directly
+and through a `salat serve` server in a second (spawned) process over
+`tcp/127.0.0.1`, for a planar skill without IK and for `profile_transfer` with Panda IK
+(T = 100); then answers per second with several concurrent clients, each its own Zenoh
+session.
+
+Models come from `--data-dir` when it holds a version of the skill; otherwise the bench
+trains one into a temporary folder with `--kind` (default `tpgmm`, seconds to fit; the
+service overhead, not the model, is what this measures) and says so in the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import socket
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..library import train_skill, training_demos
+from ..wire import GenerateRequest, WireError
+
+__all__ = ["BenchRow", "format_table", "register", "run_service_bench"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `salat bench service`."""
+    p = subparsers.add_parser(
+        "service", help="query latency in-process vs through Zenoh, and throughput"
+    )
+    p.add_argument("--data-dir", help="use trained models from here when it has them")
+    p.add_argument("--kind", default="tpgmm", help="model kind to train when none is stored")
+    p.add_argument("--planar", default="docker", help="planar skill (no IK) to measure")
+    p.add_argument("--n", type=int, default=400, help="queries per latency case (default 400)")
+    p.add_argument("--n-ik", type=int, default=100, help="queries of the IK case (default 100)")
+    p.add_argument("--clients", type=int, default=8, help="concurrent clients (default 8)")
+    p.add_argument("--seconds", type=float, default=3.0, help="throughput window (default 3)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    rows, notes = run_service_bench(
+        data_dir=args.data_dir,
+        kind=args.kind,
+        planar=args.planar,
+        n=args.n,
+        n_ik=args.n_ik,
+        clients=args.clients,
+        seconds=args.seconds,
+        log=print,
+    )
+    print(format_table(rows, notes))
+    return 0
+
+
+@dataclass(frozen=True)
+class BenchRow:
+    """One line of the table.
+
+    Attributes:
+        case: What was asked (skill, IK or not, T).
+        path: `in-process` or `zenoh` (with the number of clients).
+        p50_ms: Median latency [ms].
+        p99_ms: 99th percentile latency [ms].
+        rate: Answers per second.
+        errors: Failed queries.
+    """
+
+    case: str
+    path: str
+    p50_ms: float
+    p99_ms: float
+    rate: float
+    errors: int = 0
+
+
+def _row(case: str, path: str, latencies: list[float], elapsed: float, errors: int) -> BenchRow:
+    """Latencies [s] → a row with p50/p99 [ms] and the rate over `elapsed` [s].
+
+    The rate counts answers; `_timed` makes sequential calls, so for one client it is
+    1 / mean latency.
+    """
+    lat = np.asarray(latencies) * 1e3
+    p50, p99 = np.percentile(lat, [50, 99]) if len(lat) else (np.nan, np.nan)
+    return BenchRow(case, path, float(p50), float(p99), len(lat) / elapsed, errors)
+
+
+def _timed(call: Callable[[int], Any], n: int) -> tuple[list[float], float, int]:
+    latencies, errors = [], 0
+    start = time.perf_counter()
+    for i in range(n):
+        t = time.perf_counter()
+        try:
+            call(i)
+            latencies.append(time.perf_counter() - t)
+        except WireError:
+            errors += 1
+    return latencies, time.perf_counter() - start, errors
+
+
+def _server_main(options: Any, stop: Any) -> None:
+    from ..server import serve
+
+    serve(options, stop)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _prepare(
+    data_dir: str | None, kind: str, names: list[str], work: Path, log: Callable[[str], None]
+) -> tuple[Any, list[str]]:
+    """A library in `work` holding a current version of every skill, and notes on them."""
+    from ..library import SkillLibrary
+    from ..skills import load_skills
+
+    shipped = load_skills()
+    specs = {name: shipped[name] for name in names}
+    library = SkillLibrary(specs, work)
+    stored = SkillLibrary(specs, data_dir) if data_dir else None
+    notes = []
+    for name in names:
+        if stored is not None and name not in stored.untrained():
+            mv = stored.current(name)
+            library.add_version(name, mv.model, dict(mv.meta))
+            notes.append(f"{name}: {mv.model.kind} v{mv.version} from {data_dir}")
+            continue
+        log(f"training {name} ({kind}) for the bench ...")
+        spec = shipped[name]
+        spec = type(spec).from_dict({**spec.to_dict(), "model": {"kind": kind}})
+        mv = library.add_version(name, train_skill(spec, training_demos(spec)[0]))
+        notes.append(f"{name}: {kind} trained for the bench")
+    return library, notes
+
+
+def run_service_bench(
+    *,
+    data_dir: str | None = None,
+    kind: str = "tpgmm",
+    planar: str = "docker",
+    n: int = 400,
+    n_ik: int = 100,
+    clients: int = 8,
+    seconds: float = 3.0,
+    log: Callable[[str], None] = lambda _: None,
+) -> tuple[list[BenchRow], list[str]]:
+    """Measure; returns the table rows and notes on the models used.
+
+    Args:
+        data_dir: Use the versions stored here when there are any.
+        kind: Model kind to train for skills without a stored version.
+        planar: The planar skill of the no-IK cases.
+        n: Queries per no-IK latency case.
+        n_ik: Queries of the IK latency cases.
+        clients: Concurrent clients of the throughput case.
+        seconds: Length of the throughput window [s].
+        log: Progress messages.
+    """
+    from ..bench import profile, sample_queries
+    from ..server import ServeOptions, ServerConfig
+    from ..service import SkillService
+
+    if min(n, n_ik, clients) < 1 or seconds <= 0:
+        raise ConfigError("--n, --n-ik and --clients must be positive, --seconds > 0")
+    names = [planar, "profile_transfer"]
+    with tempfile.TemporaryDirectory(prefix="salat-bench-") as tmp:
+        library, notes = _prepare(data_dir, kind, names, Path(tmp), log)
+        spec = library.spec(planar)
+        if spec.dim != 2:
+            raise ConfigError(f"--planar {planar!r} is not a planar skill")
+        planar_params = [spec.task.split_row(r) for r in sample_queries(planar, "train", 64, 0)]
+        planar_params = [{k: v[0] for k, v in p.items()} for p in planar_params]
+        prof_params = [{"source": r[:3], "goal": r[3:]} for r in profile.train_queries()]
+        case_planar = f"{planar} (T={spec.n_steps}, no IK)"
+        case_ik = "profile_transfer + Panda IK (T=100)"
+
+        service = SkillService(library)
+        service.robots.get("panda")
+        rows: list[BenchRow] = []
+
+        def local_planar(i: int) -> Any:
+            return service.generate(planar, GenerateRequest(planar_params[i % 64]))
+
+        def local_ik(i: int) -> Any:
+            req = GenerateRequest(prof_params[i % 8], robot="panda", n_steps=100)
+            return service.generate("profile_transfer", req)
+
+        log("in-process ...")
+        _timed(local_planar, 20), _timed(local_ik, 2)  # warm-up: lazy imports, caches
+        rows.append(_row(case_planar, "in-process", *_timed(local_planar, n)))
+        rows.append(_row(case_ik, "in-process", *_timed(local_ik, n_ik)))
+
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        options = ServeOptions(
+            data_dir=tmp,
+            listen=(endpoint,),
+            train=False,
+            progress=False,
+            server=ServerConfig(queue_size=1024),
+        )
+        ctx = multiprocessing.get_context("spawn")
+        stop = ctx.Event()
+        proc = ctx.Process(target=_server_main, args=(options, stop), daemon=True)
+        proc.start()
+        try:
+            client = _connect(endpoint, proc)
+            with client:
+
+                def remote_planar(i: int) -> Any:
+                    return client.generate(planar, planar_params[i % 64])
+
+                def remote_ik(i: int) -> Any:
+                    return client.generate(
+                        "profile_transfer", prof_params[i % 8], robot="panda", n_steps=100
+                    )
+
+                log("through Zenoh ...")
+                _timed(remote_planar, 20), _timed(remote_ik, 2)
+                rows.append(_row(case_planar, "zenoh, 1 client", *_timed(remote_planar, n)))
+                rows.append(_row(case_ik, "zenoh, 1 client", *_timed(remote_ik, n_ik)))
+            log(f"{clients} concurrent clients for {seconds:g} s ...")
+            rows.append(_concurrent(endpoint, planar, planar_params, case_planar, clients, seconds))
+        finally:
+            stop.set()
+            proc.join(10)
+            if proc.is_alive():
+                proc.kill()
+    return rows, notes
+
+
+def _connect(endpoint: str, proc: Any) -> Any:
+    from ..client import SkillClient
+
+    deadline = time.monotonic() + 60
+    while True:
+        if not proc.is_alive():
+            raise ConfigError("the bench server process died at start; see its log above")
+        try:
+            client = SkillClient(connect=[endpoint], timeout=30)
+            client.skills()
+            return client
+        except WireError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
+def _concurrent(
+    endpoint: str, skill: str, params: list[dict], case: str, clients: int, seconds: float
+) -> BenchRow:
+    from ..client import SkillClient
+
+    sessions = [SkillClient(connect=[endpoint], timeout=30) for _ in range(clients)]
+    latencies: list[list[float]] = [[] for _ in sessions]
+    errors = [0] * clients
+    barrier = threading.Barrier(clients + 1)
+    deadline = [0.0]
+
+    def loop(k: int) -> None:
+        barrier.wait()
+        i = k
+        while time.perf_counter() < deadline[0]:
+            t = time.perf_counter()
+            try:
+                sessions[k].generate(skill, params[i % len(params)])
+                latencies[k].append(time.perf_counter() - t)
+            except WireError:
+                errors[k] += 1
+            i += clients
+
+    threads = [threading.Thread(target=loop, args=(k,)) for k in range(clients)]
+    try:
+        for t in threads:
+            t.start()
+        deadline[0] = time.perf_counter() + seconds
+        start = time.perf_counter()
+        barrier.wait()
+        for t in threads:
+            t.join()
+        elapsed = time.perf_counter() - start
+    finally:
+        for c in sessions:
+            c.close()
+    flat = [x for lat in latencies for x in lat]
+    return _row(case, f"zenoh, {clients} clients", flat, elapsed, sum(errors))
+
+
+def format_table(rows: list[BenchRow], notes: list[str]) -> str:
+    """The markdown table, the added Zenoh latency, and the notes."""
+    lines = [
+        "| case | path | p50 [ms] | p99 [ms] | answers/s | errors |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.case} | {r.path} | {r.p50_ms:.3f} | {r.p99_ms:.3f} | {r.rate:.0f} | {r.errors} |"
+        )
+    local = {r.case: r.p50_ms for r in rows if r.path == "in-process"}
+    lines.append("")
+    for r in rows:
+        if r.path == "zenoh, 1 client" and r.case in local:
+            lines.append(f"Zenoh adds {r.p50_ms - local[r.case]:.3f} ms to the p50 of {r.case}.")
+    lines += [f"Models: {note}." for note in notes]
+    return "\n".join(lines)

@@ -1,0 +1,252 @@
+"""`salat query [<skill>] [--param frame=v1,v2,...]`: ask a running skill server.
+
+Without a skill it lists the skills; with a skill and no parameters it shows the skill's
+description; with parameters it generates and prints a summary, and `--save DIR` writes
+the arrays as `.npy`, the rest as `reply.json`, and a PNG plot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..client import SkillClient
+from ..errors import InputError
+from ..network import DEFAULT_ENDPOINT, session_config
+from ..wire import MODES, GenerateReply
+
+__all__ = ["format_reply", "parse_params", "register", "save_reply"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `salat query`."""
+    p = subparsers.add_parser(
+        "query",
+        help="ask a skill server: list skills, describe one, or generate a trajectory",
+        description="Examples: `salat query`, `salat query docker`, "
+        "`salat query docker --param start=1,2,0.5 --param goal=12,12,3.5 --robot panda`.",
+    )
+    p.add_argument("skill", nargs="?", help="skill name (omit to list the skills)")
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="FRAME=V1,V2,...",
+        help="task parameters of one frame in its layout (repeat per frame)",
+    )
+    p.add_argument("--robot", help="robot model for a joint trajectory (e.g. panda)")
+    p.add_argument("--seed-joints", help="IK start joints, comma separated [rad]")
+    p.add_argument("--mode", choices=MODES, default="mean", help="mean, sample or best")
+    p.add_argument("--samples", type=int, default=1, help="draws for sample/best")
+    p.add_argument("--seed", type=int, default=0, help="seed of the draws")
+    p.add_argument("--n-steps", type=int, help="points per trajectory (default the skill's)")
+    p.add_argument("--duration", type=float, help="execution time [s] (default the skill's)")
+    p.add_argument("--save", type=Path, metavar="DIR", help="write .npy arrays, JSON and a PNG")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"server or router endpoint (default {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument("--config", help="a Zenoh JSON5 config file for the client session")
+    p.add_argument("--namespace", default="salat", help="key namespace (default salat)")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait (default 10)")
+    p.set_defaults(func=_run)
+
+
+def parse_params(items: Sequence[str]) -> dict[str, list[float]]:
+    """Parse `frame=v1,v2,...` strings.
+
+    Raises:
+        InputError: A malformed item or a frame given twice, named in the message.
+    """
+    out: dict[str, list[float]] = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        if not sep or not name:
+            raise InputError(f"--param {item!r}: expected FRAME=V1,V2,...")
+        if name in out:
+            raise InputError(f"--param: frame {name!r} given twice")
+        try:
+            out[name] = [float(v) for v in values.split(",")]
+        except ValueError:
+            raise InputError(f"--param {item!r}: values must be numbers separated by ','") from None
+    return out
+
+
+def _run(args: argparse.Namespace) -> int:
+    connect = args.connect or ([] if args.config else [DEFAULT_ENDPOINT])
+    conf = session_config(
+        mode=None if args.config else "client", connect=connect, config_file=args.config
+    )
+    with SkillClient(config=conf, namespace=args.namespace, timeout=args.timeout) as client:
+        if args.skill is None:
+            for s in client.skills():
+                version = "-" if s["version"] is None else f"v{s['version']}"
+                extra = ""
+                if "training" in s:
+                    t = s["training"]
+                    extra = f"  {t['stage']} {t['fraction']:.0%}" + (
+                        f"  {t['error']}" if t.get("error") else ""
+                    )
+                print(f"{s['name']:<28} {s['state']:<12} {version:<6}{extra}")
+            return 0
+        if not args.param:
+            print(json.dumps(client.info(args.skill), indent=2))
+            return 0
+        seed_joints = None
+        if args.seed_joints:
+            seed_joints = parse_params([f"q={args.seed_joints}"])["q"]
+        started = time.perf_counter()
+        reply = client.generate(
+            args.skill,
+            parse_params(args.param),
+            robot=args.robot,
+            seed_joints=seed_joints,
+            mode=args.mode,
+            samples=args.samples,
+            seed=args.seed,
+            n_steps=args.n_steps,
+            duration=args.duration,
+        )
+        round_trip = (time.perf_counter() - started) * 1e3
+    print(format_reply(reply, round_trip))
+    if args.save is not None:
+        for path in save_reply(reply, args.save):
+            print(f"wrote {path}")
+    return 0
+
+
+def _point(p: np.ndarray) -> str:
+    return "(" + ", ".join(f"{v:.3f}" for v in p) + ")"
+
+
+def format_reply(reply: GenerateReply, round_trip_ms: float | None = None) -> str:
+    """A human summary of a generate reply."""
+    traj = reply.trajectory
+    length = float(np.linalg.norm(np.diff(traj, axis=0), axis=1).sum())
+    lines = [
+        f"skill {reply.skill}  version {reply.version} ({reply.kind})",
+        f"  trajectory  {traj.shape[0]} points x {traj.shape[1]}D over {reply.times[-1]:.2f} s, "
+        f"path length {length:.3f} {reply.units}",
+        f"  from {_point(traj[0])} to {_point(traj[-1])}",
+    ]
+    if reply.attention is not None:
+        mean = reply.attention.mean(axis=0)
+        share = ", ".join(f"{f} {w:.2f}" for f, w in zip(reply.frames, mean, strict=True))
+        lines.append(f"  attention   mean over time: {share}")
+    if reply.samples is not None:
+        lines.append(f"  samples     {len(reply.samples)} drawn, answer = draw {reply.chosen}")
+        if reply.checks is not None:
+            lines.append(f"  checks      {sum(reply.checks)} of {len(reply.checks)} pass")
+    if reply.robot is not None:
+        r = reply.robot
+        rot = r.orientation_error[np.isfinite(r.orientation_error)]
+        rot_max = f"{rot.max():.2e} rad" if len(rot) else "n/a (position only)"
+        lines += [
+            f"  robot       {r.robot}: {r.q.shape[1]} joints, ik_ok {r.ik_ok}",
+            f"  IK error    position max {r.position_error.max() * 1e3:.3f} mm, "
+            f"orientation max {rot_max}",
+            f"  tool        from {_point(r.positions[0])} to {_point(r.positions[-1])} m "
+            "(base frame)",
+        ]
+    timing = f"  server      {reply.compute_ms:.2f} ms"
+    if round_trip_ms is not None:
+        timing += f", round trip {round_trip_ms:.2f} ms"
+    lines.append(timing)
+    return "\n".join(lines)
+
+
+def save_reply(reply: GenerateReply, folder: str | Path) -> list[Path]:
+    """Write a reply: arrays as `.npy`, everything else as `reply.json`, and `plot.png`.
+
+    Returns:
+        The files written.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    arrays: dict[str, np.ndarray | None] = {
+        "trajectory": reply.trajectory,
+        "times": reply.times,
+        "attention": reply.attention,
+        "samples": reply.samples,
+    }
+    if reply.robot is not None:
+        for name in ("q", "positions", "orientations", "position_error", "orientation_error"):
+            arrays[f"robot_{name}"] = getattr(reply.robot, name)
+    written = []
+    for name, array in arrays.items():
+        if array is not None:
+            path = folder / f"{name}.npy"
+            np.save(path, array)
+            written.append(path)
+    meta: dict[str, Any] = {
+        "skill": reply.skill,
+        "version": reply.version,
+        "kind": reply.kind,
+        "units": reply.units,
+        "frames": list(reply.frames),
+        "checks": None if reply.checks is None else list(reply.checks),
+        "chosen": reply.chosen,
+        "compute_ms": reply.compute_ms,
+        "arrays": {p.stem: list(np.load(p).shape) for p in written},
+    }
+    if reply.robot is not None:
+        meta["robot"] = {
+            "name": reply.robot.robot,
+            "joint_names": list(reply.robot.joint_names),
+            "ik_ok": reply.robot.ik_ok,
+        }
+    path = folder / "reply.json"
+    path.write_text(json.dumps(meta, indent=2) + "\n")
+    written.append(path)
+    written.append(plot_reply(reply, folder / "plot.png"))
+    return written
+
+
+def plot_reply(reply: GenerateReply, path: str | Path) -> Path:
+    """Plot a reply: the path (top view), attention over time, joints over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = 1 + (reply.attention is not None) + (reply.robot is not None)
+    fig, axes = plt.subplots(1, panels, figsize=(5 * panels, 4.5), squeeze=False)
+    ax = axes[0, 0]
+    if reply.samples is not None:
+        for s in reply.samples:
+            ax.plot(s[:, 0], s[:, 1], color="0.75", lw=0.8)
+    traj = reply.trajectory
+    ax.plot(traj[:, 0], traj[:, 1], color="C0", lw=2, label=f"v{reply.version}")
+    ax.plot(*traj[0, :2], "o", color="C2", label="start")
+    ax.plot(*traj[-1, :2], "s", color="C3", label="end")
+    ax.set(aspect="equal", xlabel=f"x [{reply.units}]", ylabel=f"y [{reply.units}]")
+    ax.set_title(f"{reply.skill} (top view)")
+    ax.legend(loc="best", fontsize=8)
+    col = 1
+    if reply.attention is not None:
+        ax = axes[0, col]
+        for k, name in enumerate(reply.frames):
+            ax.plot(reply.times, reply.attention[:, k], label=name)
+        ax.set(xlabel="t [s]", ylabel="attention", ylim=(-0.02, 1.02), title="frame attention")
+        ax.legend(fontsize=8)
+        col += 1
+    if reply.robot is not None:
+        ax = axes[0, col]
+        for j, name in enumerate(reply.robot.joint_names):
+            ax.plot(reply.robot.times, reply.robot.q[:, j], label=name)
+        ax.set(xlabel="t [s]", ylabel="q [rad]", title=f"{reply.robot.robot} joints")
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
