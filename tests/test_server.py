@@ -327,3 +327,27 @@ def test_full_queue_answers_overloaded_at_once(server: tuple[str, subprocess.Pop
     assert outcomes.count("ok") <= 16 + 2  # the queue bound (16), plus any finished meanwhile
     with SkillClient(connect=[endpoint]) as c:
         still_answers(c)
+
+
+# ---------------------------------------------------------------------------- salat query
+def test_salat_query_prints_and_saves(
+    server: tuple[str, subprocess.Popen], tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from salat_service.cli import main
+
+    endpoint, _ = server
+    base = ["query", "--connect", endpoint]
+    assert main(base) == 0
+    assert "line" in capsys.readouterr().out
+    out = tmp_path / "out"
+    args = [*base, "line", "--param", "start=1,1,0.3", "--param", "goal=12,12,3.5"]
+    assert main([*args, "--robot", "panda", "--save", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "skill line  version 1 (tpgmm)" in text and "ik_ok True" in text
+    assert np.load(out / "trajectory.npy").shape == (20, 2)
+    assert np.load(out / "robot_q.npy").shape == (20, 7)
+    meta = json.loads((out / "reply.json").read_text())
+    assert meta["robot"]["joint_names"][0] == "panda_joint1" and meta["version"] == 1
+    assert (out / "plot.png").read_bytes()[:4] == b"\x89PNG"
+    assert main([*base, "line", "--param", "start=1,1"]) == 2
+    assert "bad_request" in capsys.readouterr().err
