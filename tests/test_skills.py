@@ -1,9 +1,12 @@
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from salat_service.bench import EXPERIMENTS, profile
+from salat_service.bench import EXPERIMENTS, default_data_root, load_paper_dataset, profile
+from salat_service.demos import resample
 from salat_service.errors import ConfigError
+from salat_service.kinematics import load_robot, solve_trajectory
 from salat_service.skills import SkillSpec, load_skill, load_skills
 
 SHIPPED = load_skills()
@@ -115,3 +118,20 @@ def test_files_errors_name_the_file(tmp_path: Path) -> None:
         load_skill(tmp_path / "nothing")
     with pytest.raises(ConfigError, match="no such skills folder"):
         load_skills(tmp_path / "none")
+
+
+@pytest.mark.skipif(default_data_root() is None, reason="../shared/datasets/salat-paper absent")
+@pytest.mark.parametrize("robot", ["panda", "ur5"])
+def test_docker_placements_let_the_robots_follow_the_human_demos(robot: str) -> None:
+    arm = load_robot(robot)
+    for name in sorted(EXPERIMENTS):
+        spec = SHIPPED[name]
+        times = np.linspace(0.0, spec.duration, spec.n_steps)
+        demos = load_paper_dataset(name)
+        reached = [
+            solve_trajectory(
+                arm, spec.placement.to_base(resample(d.trajectory, spec.n_steps)), times
+            ).ok
+            for d in demos
+        ]
+        assert sum(reached) >= 0.95 * len(demos), (name, sum(reached), len(demos))
