@@ -434,8 +434,8 @@ class RobotTrajectory:
         positions: `(T, 3)` tool positions in the robot's base frame [m].
         orientations: `(T, 4)` tool orientations in the base frame, quaternions `qx, qy, qz, qw`.
         position_error: `(T,)` IK position error per waypoint [m].
-        orientation_error: `(T,)` IK orientation error per waypoint [rad] (0 for
-            position-only skills).
+        orientation_error: `(T,)` IK orientation error per waypoint [rad]; NaN for
+            position-only skills.
         ik_ok: Whether every waypoint is within tolerance and the limits hold.
     """
 
