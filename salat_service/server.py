@@ -48,6 +48,7 @@ __all__ = ["ServeOptions", "ServerConfig", "SkillServer", "serve"]
 log = logging.getLogger(__name__)
 
 _STOP = object()
+TRAINING_THREAD = "salat-training"
 
 
 @dataclass(frozen=True)
@@ -334,7 +335,9 @@ def serve(options: ServeOptions, stop: threading.Event) -> None:
     """Load the skills, start the server, train what is missing, serve until `stop` is set.
 
     Skills without a model answer `not_trained` (with progress) while they train on a
-    background thread, one after another.
+    background thread (named `TRAINING_THREAD`), one after another. On stop, training is
+    cancelled at its next progress event; if that does not come within half a second,
+    the thread is still alive when this returns (see `salat serve`).
     """
     from .library import SkillLibrary
     from .network import DEFAULT_ENDPOINT, session_config
@@ -364,17 +367,21 @@ def serve(options: ServeOptions, stop: threading.Event) -> None:
             library.data_dir,
         )
         todo = library.untrained() if options.train else []
+        trainer = None
         if todo:
             library.mark_queued(todo)
-            threading.Thread(
+            trainer = threading.Thread(
                 target=_train_all,
                 args=(library, todo, options.progress),
-                name="salat-training",
-                daemon=True,  # a shutdown must not wait for an epoch to end
-            ).start()
+                name=TRAINING_THREAD,
+                daemon=True,  # a shutdown must not wait for a whole training run
+            )
+            trainer.start()
         stop.wait()
         log.info("server %s: stopping", server.server_id)
-        library.close()
+        library.close()  # training stops at its next progress event
+    if trainer is not None:
+        trainer.join(timeout=0.5)
 
 
 def _train_all(library: Any, names: list[str], progress: bool) -> None:

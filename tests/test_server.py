@@ -28,19 +28,23 @@ QUERY = {"start": [1.0, 1.0, 0.3], "goal": [12.0, 12.0, 3.5]}
 CLI = "import sys; from salat_service.cli import main; sys.exit(main())"
 
 
-def start_server(skills: Path, data: Path, endpoint: str, *extra: str) -> subprocess.Popen:
+def start_server(skills: Path, data: Path, endpoint: str | None, *extra: str) -> subprocess.Popen:
     cmd = [sys.executable, "-c", CLI, "serve", "--skills-dir", str(skills)]
-    cmd += ["--data-dir", str(data), "--listen", endpoint, "--no-progress", *extra]
+    cmd += ["--data-dir", str(data), "--no-progress", *extra]
+    if endpoint is not None:
+        cmd += ["--listen", endpoint]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def connect(endpoint: str, proc: subprocess.Popen, timeout: float = 5.0) -> SkillClient:
+def connect(
+    endpoint: str, proc: subprocess.Popen, timeout: float = 5.0, namespace: str = "salat"
+) -> SkillClient:
     """A client of the server process, once the process listens and answers."""
     deadline = time.monotonic() + 30
     while True:
         assert proc.poll() is None, proc.stdout.read()
         try:
-            client = SkillClient(connect=[endpoint], timeout=timeout)
+            client = SkillClient(connect=[endpoint], timeout=timeout, namespace=namespace)
             client.skills()
             return client
         except WireError:
@@ -275,10 +279,24 @@ def test_serve_trains_in_the_background_and_stops_on_sigterm(tmp_path: Path) -> 
         model={"kind": "tpgmm", "settings": {"n_components": 5}},
     )
     write_skill(tmp_path / "skills", docker)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = start_server(tmp_path / "skills", tmp_path / "data", endpoint)
+    port = free_port()
+    config = tmp_path / "zenoh.json5"
+    config.write_text(  # a Zenoh config file and a namespace instead of --listen
+        f'{{ mode: "peer", listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }},\n'
+        "  scouting: { multicast: { enabled: false } } }\n"
+    )
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = start_server(
+        tmp_path / "skills",
+        tmp_path / "data",
+        None,
+        "--config",
+        str(config),
+        "--namespace",
+        "cell7/salat",
+    )
     try:
-        with connect(endpoint, proc) as c:
+        with connect(endpoint, proc, namespace="cell7/salat") as c:
             states = set()
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:
@@ -351,3 +369,70 @@ def test_salat_query_prints_and_saves(
     assert (out / "plot.png").read_bytes()[:4] == b"\x89PNG"
     assert main([*base, "line", "--param", "start=1,1"]) == 2
     assert "bad_request" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------- hot swap
+def test_versions_swap_while_clients_query(tmp_path: Path) -> None:
+    from salat_service.server import ServerConfig, SkillServer
+    from salat_service.service import SkillService
+
+    library = SkillLibrary({"line": line_spec()}, tmp_path)
+    library.train("line", line_demos(seed=0))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = session_config(listen=[endpoint])
+    seen: list[int] = []
+    failures: list[Exception] = []
+    done = threading.Event()
+
+    with SkillServer(SkillService(library), conf, ServerConfig(server_id="swap")):
+        with SkillClient(connect=[endpoint], timeout=10) as client:
+
+            def ask() -> None:
+                while not done.is_set():
+                    try:
+                        seen.append(client.generate("line", QUERY).version)
+                    except Exception as exc:  # collected: the test thread asserts
+                        failures.append(exc)
+
+            asker = threading.Thread(target=ask)
+            asker.start()
+            try:
+                for seed in (1, 2, 3):
+                    while len(seen) < 5 * seed:  # some answers from each version
+                        time.sleep(0.01)
+                    library.train("line", line_demos(seed=seed))
+                while seen[-1] != 4:
+                    time.sleep(0.01)
+            finally:
+                done.set()
+                asker.join()
+    assert failures == []
+    assert seen == sorted(seen) and set(seen) == {1, 2, 3, 4}
+
+
+def test_sigterm_during_training_exits_cleanly(tmp_path: Path) -> None:
+    docker = json.loads(json.dumps(LINE))
+    docker.update(
+        name="docker",
+        n_steps=30,
+        training={"source": "synthetic:docker", "n_demos": 4},
+        # Far more epochs than the test waits for: the run is cut short by the signal.
+        model={"kind": "salat", "settings": {"flow_epochs": 3000, "patience": 3000}},
+    )
+    write_skill(tmp_path / "skills", docker)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_server(tmp_path / "skills", tmp_path / "data", endpoint)
+    try:
+        with connect(endpoint, proc) as c:
+            while True:
+                err = error_of(c.generate, "docker", QUERY)
+                assert err.code is ErrorCode.NOT_TRAINED
+                if err.details["progress"]["step"] > 0:
+                    break
+                time.sleep(0.1)
+            assert err.details["progress"]["stage"] == "flow"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        stop(proc)
+    assert not list((tmp_path / "data").glob("models/docker/v*.safetensors"))

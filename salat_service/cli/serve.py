@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
+import sys
 import threading
 
 from ..network import DEFAULT_ENDPOINT, MODES
-from ..server import ServeOptions, ServerConfig, serve
+from ..server import TRAINING_THREAD, ServeOptions, ServerConfig, serve
 
 __all__ = ["register"]
 
@@ -74,4 +76,11 @@ def _run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     serve(options, stop)
+    if any(t.name == TRAINING_THREAD and t.is_alive() for t in threading.enumerate()):
+        # Torch is inside an epoch that cannot be interrupted, and interpreter shutdown
+        # with it running aborts the process. Model versions are written atomically, so
+        # leaving now loses only the unfinished run.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
