@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import tempfile
 import threading
@@ -48,6 +49,8 @@ __all__ = [
     "train_skill",
     "training_demos",
 ]
+
+log = logging.getLogger(__name__)
 
 DATA_ENV = "SALAT_HOME"
 _MODEL_SUFFIX = ".safetensors"
@@ -278,6 +281,7 @@ class SkillLibrary:
         self._status: dict[str, TrainingStatus] = {n: TrainingStatus() for n in self._specs}
         self._lock = threading.RLock()
         self._closing = threading.Event()
+        self._listeners: list[Callable[[str, dict[str, Any]], None]] = []
         if load:
             for name in self._specs:
                 self._load_current(name)
@@ -414,6 +418,43 @@ class SkillLibrary:
         # The file first, then memory: a restart finds what was being served.
         _write_atomic(self.skill_dir(mv.skill) / _CURRENT, f"{mv.version}\n")
         self._current[mv.skill] = mv
+        self._emit(
+            mv.skill,
+            {
+                "event": "version",
+                "version": mv.version,
+                "kind": mv.model.kind,
+                "sha256": str(mv.meta.get("sha256", "")),
+            },
+        )
+
+    # ------------------------------------------------------------------ events
+    def subscribe(self, listener: Callable[[str, dict[str, Any]], None]) -> None:
+        """Call `listener(skill, event)` on every event.
+
+        Events are maps: `{"event": "version", "version", "kind", "sha256"}` when a
+        version becomes current, and `{"event": "training", **TrainingStatus.to_dict()}`
+        when training starts, progresses, ends or fails. Listeners run on the thread that
+        caused the event and must return quickly; their exceptions are logged, not raised.
+        """
+        self._listeners.append(listener)
+
+    def unsubscribe(self, listener: Callable[[str, dict[str, Any]], None]) -> None:
+        """Stop calling a listener given to `subscribe`."""
+        if listener in self._listeners:
+            self._listeners.remove(listener)
+
+    def _emit(self, skill: str, event: dict[str, Any]) -> None:
+        for listener in list(self._listeners):
+            try:
+                listener(skill, event)
+            except Exception:
+                log.exception("event listener failed on %s", skill)
+
+    def _set_status(self, name: str, status: TrainingStatus) -> None:
+        with self._lock:
+            self._status[name] = status
+        self._emit(name, {"event": "training", **status.to_dict()})
 
     def _read_version(self, name: str, version: int) -> ModelVersion:
         path = self.model_path(name, version)
@@ -445,10 +486,9 @@ class SkillLibrary:
 
     def mark_queued(self, names: Sequence[str]) -> None:
         """Report skills as waiting for training (before a training thread reaches them)."""
-        with self._lock:
-            for n in names:
-                self.spec(n)
-                self._status[n] = TrainingStatus(state="queued")
+        for n in names:
+            self.spec(n)
+            self._set_status(n, TrainingStatus(state="queued"))
 
     def train(
         self,
@@ -472,15 +512,17 @@ class SkillLibrary:
         """
         spec = self.spec(name)
         started = time.time()
-        with self._lock:
-            self._status[name] = TrainingStatus(state="training", started=started)
+        self._set_status(name, TrainingStatus(state="training", started=started))
 
         def report(event: Progress) -> None:
             if self._closing.is_set():
                 raise TrainingCancelled(f"training of {name!r} cancelled")
-            with self._lock:
-                s = self._status[name]
-                s.stage, s.step, s.total, s.loss = event.stage, event.step, event.total, event.loss
+            self._set_status(
+                name,
+                TrainingStatus(
+                    "training", event.stage, event.step, event.total, event.loss, started
+                ),
+            )
             if progress is not None:
                 progress(name, event)
 
@@ -495,17 +537,13 @@ class SkillLibrary:
                 {"n_demos": len(demos), "source": source, "train_seconds": time.time() - started},
             )
         except TrainingCancelled:
-            with self._lock:
-                self._status[name] = TrainingStatus(state="idle")
+            self._set_status(name, TrainingStatus(state="idle"))
             raise
         except Exception as exc:
-            with self._lock:
-                self._status[name] = TrainingStatus(
-                    state="failed", started=started, error=f"{type(exc).__name__}: {exc}"
-                )
+            error = f"{type(exc).__name__}: {exc}"
+            self._set_status(name, TrainingStatus(state="failed", started=started, error=error))
             raise
-        with self._lock:
-            self._status[name] = TrainingStatus()
+        self._set_status(name, TrainingStatus())
         return mv
 
     def close(self) -> None:

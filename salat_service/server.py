@@ -4,7 +4,11 @@ Queryables (under the namespace, default `salat`):
 
 - `salat/skills`: the list of skills with state and version;
 - `salat/skills/*/info`: one skill's description, frames, state and versions;
-- `salat/skills/*/generate`: a `GenerateRequest` in, a `GenerateReply` out.
+- `salat/skills/*/generate`: a `GenerateRequest` in, a `GenerateReply` out;
+- any extra queryables given as `handlers`.
+
+It publishes the library's events (training progress, new current versions) on
+`salat/events/<skill>`.
 
 Zenoh runs the callbacks of one entity one at a time on one thread, so the callbacks
 only enqueue the query and return; a bounded pool of worker threads decodes, answers and
@@ -24,6 +28,7 @@ import queue
 import threading
 import uuid
 from collections import defaultdict
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -43,7 +48,7 @@ from .wire import (
     unpack,
 )
 
-__all__ = ["ServeOptions", "ServerConfig", "SkillServer", "serve"]
+__all__ = ["Handler", "ServeOptions", "ServerConfig", "SkillServer", "serve"]
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +87,10 @@ class ServerConfig:
             raise ConfigError(f"server id {self.server_id!r} must be letters, digits, - and _")
 
 
+# An extra queryable's handler: (key of the query, decoded message or None) → reply map.
+Handler = Callable[[str, dict[str, Any] | None], dict[str, Any]]
+
+
 @dataclass
 class _Job:
     kind: str  # "list", "info" or "generate"
@@ -101,6 +110,8 @@ class SkillServer:
         service: What answers the queries.
         zenoh_config: The session's config (`network.session_config`).
         config: Server settings.
+        handlers: Extra queryables: key expression → `Handler`, answered by the same
+            worker pool with the same error replies (for train, define, teleop control).
     """
 
     def __init__(
@@ -108,11 +119,13 @@ class SkillServer:
         service: SkillService,
         zenoh_config: zenoh.Config,
         config: ServerConfig | None = None,
+        handlers: Mapping[str, Handler] | None = None,
     ) -> None:
         self.service = service
         self.config = config or ServerConfig()
         self.keys = Keys(self.config.namespace)
         self._zenoh_config = zenoh_config
+        self._handlers = dict(handlers or {})
         self._queue: queue.Queue = queue.Queue()
         self._workers: list[threading.Thread] = []
         self._entities: list[Any] = []
@@ -143,13 +156,16 @@ class SkillServer:
                 t.start()
                 self._workers.append(t)
             s = self._session
-            for kind, key in (
+            queryables = [
                 ("list", self.keys.skills),
                 ("info", self.keys.info("*")),
                 ("generate", self.keys.generate("*")),
-            ):
+            ]
+            queryables += [(f"handler:{key}", key) for key in self._handlers]
+            for kind, key in queryables:
                 self._entities.append(s.declare_queryable(key, self._enqueuer(kind), complete=True))
             self._entities.append(s.liveliness().declare_token(self.keys.server(self.server_id)))
+            self.service.library.subscribe(self._publish_event)
         except Exception:
             self.close()
             raise
@@ -164,6 +180,7 @@ class SkillServer:
         if self._stopped.is_set():
             return
         self._stopped.set()
+        self.service.library.unsubscribe(self._publish_event)
         for entity in self._entities:
             try:
                 entity.undeclare()
@@ -208,6 +225,12 @@ class SkillServer:
                 log.exception("query callback failed")
 
         return on_query
+
+    def _publish_event(self, skill: str, event: dict[str, Any]) -> None:
+        """Put a library event on `<namespace>/events/<skill>` (from the emitting thread)."""
+        session = self._session
+        if session is not None and not self._stopped.is_set():
+            session.put(self.keys.events(skill), pack({"skill": skill, **event}), encoding=ENCODING)
 
     def _admit(self) -> bool:
         """Count a query in if fewer than `queue_size` are waiting or being answered."""
@@ -260,6 +283,10 @@ class SkillServer:
         generate: dict[str, list[tuple[_Job, GenerateRequest]]] = defaultdict(list)
         for job in batch:
             try:
+                if job.kind.startswith("handler:"):
+                    message = None if job.query.payload is None else self._payload(job)
+                    self._reply(job, self._handlers[job.kind[8:]](job.key, message))
+                    continue
                 if job.kind == "list":
                     self._reply(job, self.service.list_skills())
                     continue
@@ -282,7 +309,7 @@ class SkillServer:
     def _payload(job: _Job) -> dict:
         payload = job.query.payload
         if payload is None:
-            raise WireError(ErrorCode.BAD_REQUEST, "generate needs a msgpack request payload")
+            raise WireError(ErrorCode.BAD_REQUEST, f"{job.key} needs a msgpack request payload")
         if len(payload) > MAX_MESSAGE_BYTES:  # before copying it out of Zenoh
             raise WireError(
                 ErrorCode.BAD_REQUEST,

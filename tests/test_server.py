@@ -436,3 +436,42 @@ def test_sigterm_during_training_exits_cleanly(tmp_path: Path) -> None:
     finally:
         stop(proc)
     assert not list((tmp_path / "data").glob("models/docker/v*.safetensors"))
+
+
+def test_events_and_extra_handlers(tmp_path: Path) -> None:
+    from salat_service.errors import InputError
+    from salat_service.server import SkillServer
+    from salat_service.service import SkillService
+    from salat_service.wire import unpack
+
+    library = SkillLibrary({"line": line_spec()}, tmp_path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def echo(key: str, message: dict | None) -> dict:
+        if message is None:
+            raise InputError("echo needs a message")
+        return {"key": key, "got": message}
+
+    events: list[dict] = []
+    handlers = {"salat/skills/*/echo": echo}
+    with SkillServer(SkillService(library), session_config(listen=[endpoint]), handlers=handlers):
+        with zenoh.open(session_config(mode="client", connect=[endpoint])) as session:
+            with session.declare_subscriber(
+                "salat/events/*", lambda s: events.append(unpack(s.payload.to_bytes()))
+            ):
+                time.sleep(0.2)  # let the subscription reach the server
+                library.train("line", line_demos())
+                deadline = time.monotonic() + 10
+                while not any(e.get("state") == "idle" for e in events):  # the last event
+                    assert time.monotonic() < deadline, events
+                    time.sleep(0.01)
+            with SkillClient(session, timeout=5) as client:
+                answer = client.request("salat/skills/line/echo", pack({"a": 1}))
+                err = error_of(client.request, "salat/skills/line/echo")
+    assert answer == {"key": "salat/skills/line/echo", "got": {"a": 1}}
+    assert err.code is ErrorCode.BAD_REQUEST and err.message == "echo needs a message"
+    training = [e for e in events if e["event"] == "training"]
+    assert training[0]["state"] == "training" and training[-1]["state"] == "idle"
+    assert any(e["step"] > 0 for e in training)
+    version = next(e for e in events if e["event"] == "version")
+    assert version["skill"] == "line" and version["version"] == 1 and len(version["sha256"]) == 64
