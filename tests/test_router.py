@@ -35,7 +35,7 @@ class Spy:
         self._lock = threading.Lock()
         self._entities = [
             session.declare_queryable(k, self._on_query, complete=True)
-            for k in ("salat/skills", "salat/skills/*/*", "salat/teleop/*/*/control")
+            for k in ("salat/skills", "salat/skills/docker/*", "salat/teleop/*/*/control")
         ]
         self._entities.append(session.declare_subscriber("salat/**", self._on_put))
         self._entities.append(session.liveliness().declare_token("salat/servers/spy"))
@@ -217,3 +217,32 @@ def test_router_stops_on_sigterm_and_frees_its_port(tmp_path: Path) -> None:
     assert "access control (4 policies, default deny)" in out
     second = start_router(config, port)  # the port is free again
     assert stop(second) and second.returncode == 0
+
+
+def test_clients_that_start_before_the_server_reach_it_once_it_is_up(cell: Cell) -> None:
+    # The router must forward the server's later declarations to them, or their queries
+    # and publications would go nowhere.
+    got: list[str] = []
+    with cell.open("robot") as robot, cell.open("teleop") as teleop:
+        querier = robot.declare_querier("salat/skills/late/generate", timeout=2.0)
+        publisher = teleop.declare_publisher("salat/teleop/docker/late")
+        before = [r.ok.payload.to_bytes() for r in querier.get() if r.ok is not None]
+        with (
+            cell.open("server") as server,
+            server.declare_queryable(
+                "salat/skills/late/generate", lambda q: q.reply(q.key_expr, b"late"), complete=True
+            ),
+            # As TeleopService declares it: every skill, every session.
+            server.declare_subscriber("salat/teleop/*/*", lambda s: got.append(str(s.key_expr))),
+        ):
+            time.sleep(0.3)
+            answers = [r.ok.payload.to_bytes() for r in querier.get() if r.ok is not None]
+            publisher.put(b"sample")
+            deadline = time.monotonic() + 5
+            while not got and time.monotonic() < deadline:
+                time.sleep(0.05)
+        querier.undeclare()
+        publisher.undeclare()
+    assert before == []
+    assert answers == [b"late"]
+    assert got == ["salat/teleop/docker/late"]

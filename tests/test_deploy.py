@@ -1,0 +1,254 @@
+"""The cell of deploy/ as separate processes on 127.0.0.1: router, skill server, clients.
+
+Processes: `salat router` with deploy/router.json5; `salat serve` with deploy/server.json5
+(a client of the router, serving a small pre-trained TP-GMM skill named `docker` and an
+untrained `line`); and, because `salat serve` does not host teleop ingest or the train
+queryable yet, a second server-role process (`cell_helpers.teleop_server`) running
+`TeleopService` on a real SQLite store and recording every train query and publication
+that reaches it. Robots, stations and operators connect with their role's config;
+`salat health` and `salat controller` run as processes of their own. No container engine
+runs here, so this is the compose file's topology without the containers.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from cell_helpers import CLI, Cell, stop
+from service_helpers import LINE, line_demos, line_spec, write_skill
+
+from salat_service.client import SkillClient
+from salat_service.library import SkillLibrary
+from salat_service.store import DemoStore
+from salat_service.teleop import Station
+from salat_service.teleop_sim import replay
+from salat_service.wire import ErrorCode, Keys, WireError, pack
+
+QUERY = {"start": [1.0, 1.0, 0.3], "goal": [12.0, 12.0, 3.5]}
+KEYS = Keys()
+
+
+@dataclass
+class Deployment:
+    cell: Cell
+    server: subprocess.Popen
+    teleop: subprocess.Popen
+    teleop_data: Path
+    seen_file: Path
+
+    def client(self, role: str) -> SkillClient:
+        return SkillClient(config=self.cell.zconfig(role), timeout=5.0)
+
+    def seen(self) -> list[tuple[str, str]]:
+        if not self.seen_file.exists():
+            return []
+        lines = self.seen_file.read_text().splitlines()
+        return [(e["kind"], e["key"]) for e in map(json.loads, lines)]
+
+    def stored(self, skill: str) -> list[int]:
+        with DemoStore(self.teleop_data) as store:
+            return [d.demo_id for d in store.list(skill)]
+
+
+def wait_ready(proc: subprocess.Popen, ready: callable, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not ready():
+        assert proc.poll() is None, proc.communicate()[0]
+        assert time.monotonic() < deadline, "process did not become ready"
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
+    root = tmp_path_factory.mktemp("deploy")
+    skills, data, teleop_data = root / "skills", root / "data", root / "teleop-data"
+    # `docker` is in the policy's teleop list; `line` is not. Both are the quick line skill.
+    write_skill(skills, {**LINE, "name": "docker"})
+    write_skill(skills, LINE)
+    SkillLibrary({"docker": line_spec(name="docker")}, data).train("docker", line_demos())
+    cell = Cell(root)
+    serve = ["serve", "--config", str(cell.configs["server"]), "--skills-dir", str(skills)]
+    serve += ["--data-dir", str(data), "--no-train", "--no-progress"]
+    server = subprocess.Popen(
+        [sys.executable, "-c", CLI, *serve],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    seen_file = root / "seen.jsonl"
+    helper = [str(cell.configs["server"]), str(skills), str(teleop_data), str(seen_file)]
+    teleop = subprocess.Popen(
+        [sys.executable, str(Path(__file__).with_name("cell_helpers.py")), *helper],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    deployment = Deployment(cell, server, teleop, teleop_data, seen_file)
+    try:
+        assert teleop.stdout.readline().strip() == "ready", teleop.communicate()[0]
+
+        def answers() -> bool:
+            try:
+                with deployment.client("robot") as robot:
+                    return len(robot.skills()) == 2
+            except WireError:
+                return False
+
+        wait_ready(server, answers)
+        yield deployment
+    finally:
+        outs = [stop(p) for p in (teleop, server)]
+        out = cell.close()
+        assert cell.router.returncode == 0, out
+        assert server.returncode == 0, outs[1]
+
+
+def test_robot_gets_a_joint_trajectory(cell: Deployment) -> None:
+    with cell.client("robot") as robot:
+        names = {s["name"]: s["state"] for s in robot.skills()}
+        reply = robot.generate("docker", QUERY, robot="panda")
+    assert names == {"docker": "ready", "line": "not_trained"}
+    assert reply.robot is not None and reply.robot.ik_ok
+    assert reply.robot.q.shape == (LINE["n_steps"], 7)
+    assert reply.version == 1
+
+
+def test_robot_teleop_and_train_never_reach_the_server(cell: Deployment) -> None:
+    before = cell.stored("docker")
+    with cell.client("robot") as robot:
+        station = Station(robot.session, "docker", "robot-session", timeout=1.0)
+        with pytest.raises(WireError) as begin:
+            station.begin(QUERY)
+        for i in range(20):
+            station.send(i, 0.01 * i, [1.0 + 0.1 * i, 1.0])
+        with pytest.raises(WireError) as train:
+            robot.request(KEYS.train("docker"), pack({}))
+        station.close()
+    assert begin.value.code == ErrorCode.NO_SERVER
+    assert train.value.code == ErrorCode.NO_SERVER
+    # A teleop-role publication sent afterwards does arrive: the server was listening.
+    with cell.client("teleop") as teleop, Station(teleop.session, "docker", "probe") as probe:
+        probe.send(0, 0.0, [1.0, 1.0])
+        deadline = time.monotonic() + 5
+        while ("put", KEYS.teleop("docker", "probe")) not in cell.seen():
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+    seen = cell.seen()
+    assert not [e for e in seen if "robot-session" in e[1] or e[0] == "train"], seen
+    assert cell.stored("docker") == before
+
+
+def test_teleop_adds_a_demonstration(cell: Deployment) -> None:
+    before = cell.stored("docker")
+    with cell.client("teleop") as teleop:
+        station = Station(teleop.session, "docker", "teleop-session")
+        result = replay(station, line_demos(1, seed=5)[0], rate=100, duration=0.5, realtime=False)
+        station.close()
+    assert result.status == "accepted", result.error
+    assert cell.stored("docker") == [*before, result.answer["demo_id"]]
+    with DemoStore(cell.teleop_data) as store:
+        record = store.get(result.answer["demo_id"])
+    assert record.demo.trajectory.shape == (LINE["n_steps"], 2)
+
+
+def test_teleop_is_refused_for_a_skill_it_is_not_allowed(cell: Deployment) -> None:
+    with cell.client("teleop") as teleop:
+        station = Station(teleop.session, "line", "line-session", timeout=1.0)
+        with pytest.raises(WireError) as refused:
+            replay(station, line_demos(1)[0], rate=100, duration=0.3, realtime=False)
+        station.close()
+    assert refused.value.code == ErrorCode.NO_SERVER
+    assert cell.stored("line") == []
+    assert not [e for e in cell.seen() if "line-session" in e[1]]
+
+
+def test_ops_reaches_train_and_cannot_add_demonstrations(cell: Deployment) -> None:
+    before = cell.stored("docker")
+    with cell.client("ops") as ops:
+        answer = ops.request(KEYS.train("docker"), pack({}))
+        station = Station(ops.session, "docker", "ops-session", timeout=1.0)
+        with pytest.raises(WireError):
+            replay(station, line_demos(1)[0], rate=100, duration=0.3, realtime=False)
+        station.close()
+    assert answer == {"status": "received"}
+    assert ("train", KEYS.train("docker")) in cell.seen()
+    assert cell.stored("docker") == before
+
+
+def salat(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", CLI, *args], capture_output=True, text=True, timeout=60
+    )
+
+
+def test_health_command(cell: Deployment, tmp_path: Path) -> None:
+    ok = salat("health", "--config", str(cell.cell.configs["robot"]))
+    assert ok.returncode == 0, ok.stderr
+    assert ok.stdout.startswith("ok: server ") and "2 skills (1 not_trained, 1 ready)" in ok.stdout
+    missing = salat("health", "--config", str(cell.cell.configs["robot"]), "--server-id", "nope")
+    assert missing.returncode == 1
+    assert "no skill server holds a liveliness token on 'salat/servers/nope'" in missing.stdout
+    wrong = salat(
+        "health",
+        "--config",
+        str(cell.cell.configs["robot"]),
+        "--cfg",
+        'transport/auth/usrpwd/password:"wrong"',
+    )
+    assert wrong.returncode == 1
+    assert wrong.stdout.startswith("unhealthy: cannot open a Zenoh session")
+
+
+def test_controller_executes_the_joint_trajectory(cell: Deployment) -> None:
+    out = salat(
+        "controller",
+        "docker",
+        "--robot",
+        "panda",
+        "--param",
+        "start=1,1,0.3",
+        "--param",
+        "goal=12,12,3.5",
+        "--duration",
+        "0.4",
+        "--repeat",
+        "2",
+        "--config",
+        str(cell.cell.configs["robot"]),
+    )
+    assert out.returncode == 0, out.stderr
+    waypoints = [
+        line for line in out.stderr.splitlines() if "salat_service.controller: panda t=" in line
+    ]
+    assert len(waypoints) == 2 * LINE["n_steps"]
+    assert waypoints[LINE["n_steps"] - 1].split("t=")[1].startswith("0.400s")
+    assert out.stdout.count("executed docker v1 on panda: 20 waypoints, 0.40s trajectory") == 2
+
+
+def test_controller_with_a_mismatched_certificate_is_not_answered(cell: Deployment) -> None:
+    # The robot login with the ops certificate matches no subject: its queries are dropped.
+    out = salat(
+        "controller",
+        "docker",
+        "--param",
+        "start=1,1,0.3",
+        "--param",
+        "goal=12,12,3.5",
+        "--config",
+        str(cell.cell.configs["robot"]),
+        "--cfg",
+        f'transport/link/tls/connect_certificate:"{cell.cell.certs / "ops.pem"}"',
+        "--cfg",
+        f'transport/link/tls/connect_private_key:"{cell.cell.certs / "ops-key.pem"}"',
+        "--timeout",
+        "2",
+    )
+    assert out.returncode == 2
+    assert "no_server" in out.stderr
