@@ -13,6 +13,8 @@ runs here, so this is the compose file's topology without the containers.
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 import time
@@ -21,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from cell_helpers import CLI, Cell, stop
+from cell_helpers import CLI, DEPLOY, Cell, stop
 from service_helpers import LINE, line_demos, line_spec, write_skill
 
 from salat_service.client import SkillClient
@@ -42,6 +44,8 @@ class Deployment:
     teleop: subprocess.Popen
     teleop_data: Path
     seen_file: Path
+    skills: Path
+    data: Path
 
     def client(self, role: str) -> SkillClient:
         return SkillClient(config=self.cell.zconfig(role), timeout=5.0)
@@ -90,7 +94,7 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
         stderr=subprocess.STDOUT,
         text=True,
     )
-    deployment = Deployment(cell, server, teleop, teleop_data, seen_file)
+    deployment = Deployment(cell, server, teleop, teleop_data, seen_file, skills, data)
     try:
         assert teleop.stdout.readline().strip() == "ready", teleop.communicate()[0]
 
@@ -252,3 +256,50 @@ def test_controller_with_a_mismatched_certificate_is_not_answered(cell: Deployme
     )
     assert out.returncode == 2
     assert "no_server" in out.stderr
+
+
+def containerfile() -> dict[str, list[str]]:
+    """The exec-form ENTRYPOINT, CMD and HEALTHCHECK CMD of deploy/Containerfile."""
+    text = (DEPLOY / "Containerfile").read_text().replace("\\\n", " ")
+    out = {}
+    for line in text.splitlines():
+        word, _, rest = line.strip().partition(" ")
+        if word in ("ENTRYPOINT", "CMD"):
+            out[word] = json.loads(rest)
+        elif word == "HEALTHCHECK":
+            out[word] = json.loads(rest.split(" CMD ", 1)[1])
+    return out
+
+
+def test_the_images_entry_point_and_health_check(cell: Deployment, tmp_path: Path) -> None:
+    # What the container runs, run here as processes: the entry point with its config from
+    # $SALAT_ZENOH_CONFIG and its data folder from $SALAT_HOME, and the health check.
+    image = containerfile()
+    data = shutil.copytree(cell.data, tmp_path / "data")
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+        "SALAT_ZENOH_CONFIG": str(cell.cell.configs["server"]),
+        "SALAT_HOME": str(data),
+    }
+    extra = ["--skills-dir", str(cell.skills), "--no-train", "--server-id", "entry-1"]
+    health = [*image["HEALTHCHECK"], "--server-id", "entry-1"]
+    server = subprocess.Popen(
+        [*image["ENTRYPOINT"], *image["CMD"], *extra],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while (check := subprocess.run(health, env=env, capture_output=True, text=True)).returncode:
+            assert server.poll() is None, server.communicate()[0]
+            assert time.monotonic() < deadline, check.stdout
+        assert check.stdout.startswith("ok: server entry-1; 2 skills")
+    finally:
+        out = stop(server)
+    assert server.returncode == 0, out
+    assert f"data in {data}" in out
+    after = subprocess.run(health, env=env, capture_output=True, text=True)
+    assert after.returncode == 1, after.stdout
