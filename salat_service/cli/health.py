@@ -118,6 +118,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     conf = client_config(args.config, args.cfg, connect=args.connect)
+    # A config that waits for its router forever (deploy/server.json5) must not make the
+    # health check hang: give up connecting after the timeout too.
+    conf.insert_json5("connect/timeout_ms", str(round(args.timeout * 1000)))
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
