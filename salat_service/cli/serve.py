@@ -10,7 +10,7 @@ import sys
 import threading
 
 from ..network import DEFAULT_ENDPOINT, MODES
-from ..server import TRAINING_THREAD, ServeOptions, ServerConfig, serve
+from ..server import ServeOptions, ServerConfig, serve
 
 __all__ = ["register"]
 
@@ -76,11 +76,11 @@ def _run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     serve(options, stop)
-    if any(t.name == TRAINING_THREAD and t.is_alive() for t in threading.enumerate()):
-        # Torch is inside an epoch that cannot be interrupted, and interpreter shutdown
-        # with it running aborts the process. Model versions are written atomically, so
-        # leaving now loses only the unfinished run.
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
-    return 0
+    # Everything is closed and every file written (model versions atomically) by now.
+    # Leave without interpreter teardown: with torch loaded it takes 0.3 s idle and
+    # seconds on a loaded machine, and a training epoch still running in torch (it
+    # cannot be interrupted) would make it abort the process.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
