@@ -53,6 +53,7 @@ __all__ = ["Handler", "ServeOptions", "ServerConfig", "SkillServer", "serve"]
 log = logging.getLogger(__name__)
 
 _STOP = object()
+_ENCODING = zenoh.Encoding(ENCODING)
 TRAINING_THREAD = "salat-training"
 
 
@@ -230,7 +231,9 @@ class SkillServer:
         """Put a library event on `<namespace>/events/<skill>` (from the emitting thread)."""
         session = self._session
         if session is not None and not self._stopped.is_set():
-            session.put(self.keys.events(skill), pack({"skill": skill, **event}), encoding=ENCODING)
+            session.put(
+                self.keys.events(skill), pack({"skill": skill, **event}), encoding=_ENCODING
+            )
 
     def _admit(self) -> bool:
         """Count a query in if fewer than `queue_size` are waiting or being answered."""
@@ -248,7 +251,7 @@ class SkillServer:
     def _refuse(query: zenoh.Query, error: WireError) -> None:
         try:
             with query:
-                query.reply_err(error.to_payload(), encoding=ENCODING)
+                query.reply_err(error.to_payload(), encoding=_ENCODING)
         except Exception:
             log.debug("could not send %s", error.code, exc_info=True)
 
@@ -320,7 +323,7 @@ class SkillServer:
     def _reply(self, job: _Job, message: dict) -> None:
         try:
             with job.query as q:
-                q.reply(job.key, pack(message), encoding=ENCODING)
+                q.reply(job.key, pack(message), encoding=_ENCODING)
         except Exception:
             log.warning("could not reply on %s", job.key, exc_info=True)
 

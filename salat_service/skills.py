@@ -42,7 +42,6 @@ The same content arrives as a map when a skill is defined at run time
 from __future__ import annotations
 
 import dataclasses
-import re
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -52,6 +51,7 @@ from typing import Any
 from .errors import ConfigError, choices
 from .frames import FrameSpec, TaskSpec
 from .kinematics import Placement
+from .wire import MAX_STEPS, NAME_PATTERN
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -59,7 +59,6 @@ else:  # pragma: no cover (Python 3.10)
     import tomli as tomllib
 
 __all__ = [
-    "NAME_PATTERN",
     "SKILL_FILE",
     "TRAINING_SOURCES",
     "CheckSpec",
@@ -72,10 +71,7 @@ __all__ = [
 ]
 
 SKILL_FILE = "skill.toml"
-# Skill and robot names end up inside Zenoh key expressions and folder names.
-NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 TRAINING_SOURCES = ("salat-paper", "synthetic")
-MAX_STEPS = 5000
 
 
 def _check_name(name: Any, what: str) -> str:

@@ -25,7 +25,6 @@ import msgpack
 import numpy as np
 
 from .errors import SalatError, choices
-from .skills import NAME_PATTERN
 
 __all__ = [
     "ENCODING",
@@ -33,6 +32,7 @@ __all__ = [
     "MAX_SAMPLES",
     "MAX_STEPS",
     "MODES",
+    "NAME_PATTERN",
     "PROTOCOL_VERSION",
     "ErrorCode",
     "GenerateReply",
@@ -59,6 +59,8 @@ MAX_SAMPLES = 64
 # Largest array a request may carry (elements), e.g. seed joints or one frame's parameters.
 MAX_REQUEST_ARRAY = 1024
 MODES = ("mean", "sample", "best")
+# Skill and robot names end up inside key expressions (and folder names): no '/', '*', '$'.
+NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 
 _DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "<i4": np.int32}
 
