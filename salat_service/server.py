@@ -12,10 +12,9 @@ It publishes the library's events (training progress, new current versions) on
 
 Zenoh runs the callbacks of one entity one at a time on one thread, so the callbacks
 only enqueue the query and return; a bounded pool of worker threads decodes, answers and
-drops it. When the queue is full the callback answers `overloaded` at once. Every
-failure becomes `reply_err` with a protocol code (nothing a client sends reaches the
-callback thread's stack). The server also holds the liveliness token
-`salat/servers/<server-id>`.
+drops it; payloads are only ever decoded there. When the queue is full the callback
+answers `overloaded` at once. Every failure becomes `reply_err` with a protocol code.
+The server also holds the liveliness token `salat/servers/<server-id>`.
 
 The queryables are declared `complete`, so a query that several replicas could answer
 is routed to one of them.
@@ -94,7 +93,7 @@ Handler = Callable[[str, dict[str, Any] | None], dict[str, Any]]
 
 @dataclass
 class _Job:
-    kind: str  # "list", "info" or "generate"
+    kind: str  # "list", "info", "generate" or "handler:<key expression>"
     query: Any  # zenoh.Query
     key: str
 
