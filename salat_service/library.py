@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from .demos import Demonstration, stack_demos
-from .errors import ConfigError, DatasetError, SalatError, choices
+from .errors import ConfigError, DatasetError, ModelFormatError, SalatError, choices
 from .models import Progress, SkillModel, load_model, make_model
 from .skills import SkillSpec
 
@@ -353,7 +353,7 @@ class SkillLibrary:
             what = {
                 "training": f"is training ({status.stage} {status.fraction:.0%})",
                 "queued": "is queued for training",
-                "failed": f"failed to train: {status.error}",
+                "failed": f"has no usable model ({status.error})",
             }.get(status.state, "has no trained model")
             raise NotTrainedError(f"skill {name!r} {what}", status)
         return mv
@@ -463,6 +463,19 @@ class SkillLibrary:
         return ModelVersion(name, version, load_model(path), meta)
 
     def _load_current(self, name: str) -> None:
+        """Load the stored current version; one that cannot serve marks the skill failed.
+
+        A stale or damaged model file must not keep the other skills from being served:
+        the skill reports why (`status(name).error`) and counts as untrained, so that
+        `salat serve` trains a new version.
+        """
+        try:
+            self._read_current(name)
+        except (ConfigError, ModelFormatError, OSError) as exc:
+            log.warning("skill %s: stored model not loaded: %s", name, exc)
+            self._status[name] = TrainingStatus(state="failed", error=f"cannot load: {exc}")
+
+    def _read_current(self, name: str) -> None:
         marker = self.skill_dir(name) / _CURRENT
         if not marker.is_file():
             return

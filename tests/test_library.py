@@ -119,7 +119,7 @@ def test_failed_training_is_reported(tmp_path: Path) -> None:
     with pytest.raises(InputError):
         lib.train("line", [])
     assert lib.status("line").state == "failed" and "no demonstrations" in lib.status("line").error
-    with pytest.raises(NotTrainedError, match="failed to train"):
+    with pytest.raises(NotTrainedError, match="has no usable model"):
         lib.current("line")
 
 
@@ -129,10 +129,25 @@ def test_model_of_another_skill_is_refused(tmp_path: Path) -> None:
     lib = SkillLibrary({"line": spec3}, tmp_path)
     with pytest.raises(ConfigError, match="needs a model of 1 frames in 2D, got 2 frames"):
         lib.add_version("line", model)
-    # A stored model that no longer fits its (edited) spec is refused at load, by file name.
+    # A stored model that no longer fits its (edited) spec is not served; the skill says
+    # why, by file name, and counts as untrained (so that serve trains a new version).
     SkillLibrary({"line": line_spec()}, tmp_path).add_version("line", model)
-    with pytest.raises(ConfigError, match=r"v000001\.safetensors: a model of 2 frames"):
-        SkillLibrary({"line": spec3}, tmp_path)
+    lib = SkillLibrary({"line": spec3, "other": line_spec(name="other")}, tmp_path)
+    assert lib.untrained() == ["line", "other"] and lib.status("line").state == "failed"
+    assert "v000001.safetensors: a model of 2 frames" in lib.status("line").error
+    with pytest.raises(NotTrainedError, match=r"has no usable model \(cannot load"):
+        lib.current("line")
+
+
+def test_damaged_model_file_does_not_stop_the_library(tmp_path: Path) -> None:
+    lib = SkillLibrary({"line": line_spec()}, tmp_path)
+    lib.train("line", line_demos())
+    lib.model_path("line", 1).write_bytes(b"not a model")
+    again = SkillLibrary({"line": line_spec()}, tmp_path)
+    assert (
+        again.untrained() == ["line"] and "not a readable model file" in again.status("line").error
+    )
+    assert again.train("line", line_demos()).version == 2
 
 
 def test_add_skill_at_run_time(tmp_path: Path) -> None:
