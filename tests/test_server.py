@@ -73,6 +73,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, subp
     try:
         connect(endpoint, proc).close()
         yield endpoint, proc
+        proc.send_signal(signal.SIGINT)  # Ctrl-C stops it as cleanly as SIGTERM
+        assert proc.wait(timeout=10) == 0
     finally:
         stop(proc)
 
