@@ -205,7 +205,8 @@ class SkillService:
         except NotTrainedError:
             out["modes"] = []
         else:
-            out["modes"] = ["mean", "sample", "best"] if _can_sample(mv.model) else ["mean"]
+            sampling = ["sample", "best"] if spec.check is not None else ["sample"]
+            out["modes"] = ["mean", *sampling] if _can_sample(mv.model) else ["mean"]
             out["model_meta"] = {
                 k: v for k, v in mv.meta.items() if isinstance(v, str | int | float | bool)
             }
