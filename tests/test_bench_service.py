@@ -12,6 +12,6 @@ def test_service_bench_measures_every_case() -> None:
         ("profile_transfer", "zenoh, 1 client"),
         ("docker", "zenoh, 2 clients"),
     ]
-    assert all(r.errors == 0 and r.rate > 0 and r.p50_ms <= r.p99_ms for r in rows)
+    assert all(not r.errors and r.rate > 0 and r.p50_ms <= r.p99_ms for r in rows)
     table = format_table(rows, notes)
     assert table.count("\n| ") == 6 and "Zenoh adds" in table and "tpgmm trained" in table

@@ -19,8 +19,9 @@ import socket
 import tempfile
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +74,8 @@ class BenchRow:
         p50_ms: Median latency [ms].
         p99_ms: 99th percentile latency [ms].
         rate: Answers per second.
-        errors: Failed queries.
+        errors: Error replies by code (e.g. `unreachable` when IK cannot follow the
+            model's trajectory: an answer of the service, not a failure of it).
     """
 
     case: str
@@ -81,30 +83,31 @@ class BenchRow:
     p50_ms: float
     p99_ms: float
     rate: float
-    errors: int = 0
+    errors: Mapping[str, int] = field(default_factory=dict)
 
 
-def _row(case: str, path: str, latencies: list[float], elapsed: float, errors: int) -> BenchRow:
+def _row(case: str, path: str, latencies: list[float], elapsed: float, errors: Counter) -> BenchRow:
     """Latencies [s] → a row with p50/p99 [ms] and the rate over `elapsed` [s].
 
-    The rate counts answers; `_timed` makes sequential calls, so for one client it is
-    1 / mean latency.
+    Latencies and the rate count successful answers only; `_timed` makes sequential
+    calls, so for one client the rate is about 1 / mean latency.
     """
     lat = np.asarray(latencies) * 1e3
     p50, p99 = np.percentile(lat, [50, 99]) if len(lat) else (np.nan, np.nan)
-    return BenchRow(case, path, float(p50), float(p99), len(lat) / elapsed, errors)
+    return BenchRow(case, path, float(p50), float(p99), len(lat) / elapsed, dict(errors))
 
 
 def _timed(call: Callable[[int], Any], n: int) -> tuple[list[float], float, int]:
-    latencies, errors = [], 0
+    latencies: list[float] = []
+    errors: Counter = Counter()
     start = time.perf_counter()
     for i in range(n):
         t = time.perf_counter()
         try:
             call(i)
             latencies.append(time.perf_counter() - t)
-        except WireError:
-            errors += 1
+        except WireError as exc:
+            errors[exc.code.value] += 1
     return latencies, time.perf_counter() - start, errors
 
 
@@ -265,7 +268,7 @@ def _concurrent(
 
     sessions = [SkillClient(connect=[endpoint], timeout=30) for _ in range(clients)]
     latencies: list[list[float]] = [[] for _ in sessions]
-    errors = [0] * clients
+    errors = [Counter() for _ in range(clients)]
     barrier = threading.Barrier(clients + 1)
     deadline = [0.0]
 
@@ -277,8 +280,8 @@ def _concurrent(
             try:
                 sessions[k].generate(skill, params[i % len(params)])
                 latencies[k].append(time.perf_counter() - t)
-            except WireError:
-                errors[k] += 1
+            except WireError as exc:
+                errors[k][exc.code.value] += 1
             i += clients
 
     threads = [threading.Thread(target=loop, args=(k,)) for k in range(clients)]
@@ -295,18 +298,19 @@ def _concurrent(
         for c in sessions:
             c.close()
     flat = [x for lat in latencies for x in lat]
-    return _row(case, f"zenoh, {clients} clients", flat, elapsed, sum(errors))
+    return _row(case, f"zenoh, {clients} clients", flat, elapsed, sum(errors, Counter()))
 
 
 def format_table(rows: list[BenchRow], notes: list[str]) -> str:
     """The markdown table, the added Zenoh latency, and the notes."""
     lines = [
-        "| case | path | p50 [ms] | p99 [ms] | answers/s | errors |",
+        "| case | path | p50 [ms] | p99 [ms] | answers/s | error replies |",
         "| --- | --- | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
         lines.append(
-            f"| {r.case} | {r.path} | {r.p50_ms:.3f} | {r.p99_ms:.3f} | {r.rate:.0f} | {r.errors} |"
+            f"| {r.case} | {r.path} | {r.p50_ms:.3f} | {r.p99_ms:.3f} | {r.rate:.0f} | "
+            f"{', '.join(f'{n} {c}' for c, n in sorted(r.errors.items())) or 0} |"
         )
     local = {r.case: r.p50_ms for r in rows if r.path == "in-process"}
     lines.append("")
