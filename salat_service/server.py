@@ -359,6 +359,17 @@ class ServeOptions:
     progress: bool = True
     server: ServerConfig = field(default_factory=ServerConfig)
 
+    def zenoh_config(self) -> zenoh.Config:
+        """The session config: a peer on `tcp/127.0.0.1:7447` unless told otherwise."""
+        from .network import DEFAULT_ENDPOINT, session_config
+
+        listen = self.listen
+        if not listen and self.config_file is None and not self.connect:
+            listen = (DEFAULT_ENDPOINT,)
+        return session_config(
+            mode=self.mode, listen=listen, connect=self.connect, config_file=self.config_file
+        )
+
 
 def serve(options: ServeOptions, stop: threading.Event) -> None:
     """Load the skills, start the server, train what is missing, serve until `stop` is set.
@@ -369,24 +380,15 @@ def serve(options: ServeOptions, stop: threading.Event) -> None:
     the thread is still alive when this returns (see `salat serve`).
     """
     from .library import SkillLibrary
-    from .network import DEFAULT_ENDPOINT, session_config
     from .skills import load_skills
 
     library = SkillLibrary(load_skills(options.skills_dir), options.data_dir)
-    listen = options.listen
-    if not listen and options.config_file is None and not options.connect:
-        listen = (DEFAULT_ENDPOINT,)
-    zconf = session_config(
-        mode=options.mode,
-        listen=listen,
-        connect=options.connect,
-        config_file=options.config_file,
-    )
+    zconf = options.zenoh_config()
     service = SkillService(library)
     for name in service.robots.names:  # load now, not on a robot's first query
         service.robots.get(name)
     with SkillServer(service, zconf, options.server) as server:
-        where = ", ".join(listen or options.connect) or options.config_file
+        where = f"listen {zconf.get_json('listen/endpoints')}, connect {list(options.connect)}"
         log.info(
             "server %s: %d skills (%s) on %s, data in %s",
             server.server_id,

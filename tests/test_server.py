@@ -477,3 +477,14 @@ def test_events_and_extra_handlers(tmp_path: Path) -> None:
     assert any(e["step"] > 0 for e in training)
     version = next(e for e in events if e["event"] == "version")
     assert version["skill"] == "line" and version["version"] == 1 and len(version["sha256"]) == 64
+
+
+def test_serve_defaults_to_a_loopback_peer_on_7447() -> None:
+    from salat_service.server import ServeOptions
+
+    conf = ServeOptions().zenoh_config()
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    router = ServeOptions(connect=("tcp/127.0.0.1:7000",)).zenoh_config()
+    assert json.loads(router.get_json("listen/endpoints")) == []  # only connects to a router
