@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -119,7 +119,7 @@ def _run(args: argparse.Namespace) -> int:
         round_trip = (time.perf_counter() - started) * 1e3
     print(format_reply(reply, round_trip))
     if args.save is not None:
-        for path in save_reply(reply, args.save):
+        for path in save_reply(reply, args.save, parse_params(args.param)):
             print(f"wrote {path}")
     return 0
 
@@ -164,8 +164,15 @@ def format_reply(reply: GenerateReply, round_trip_ms: float | None = None) -> st
     return "\n".join(lines)
 
 
-def save_reply(reply: GenerateReply, folder: str | Path) -> list[Path]:
+def save_reply(
+    reply: GenerateReply, folder: str | Path, params: Mapping[str, Sequence[float]] | None = None
+) -> list[Path]:
     """Write a reply: arrays as `.npy`, everything else as `reply.json`, and `plot.png`.
+
+    Args:
+        reply: The answer.
+        folder: Where to write (created if missing).
+        params: The query's task parameters, recorded and drawn as frames.
 
     Returns:
         The files written.
@@ -196,6 +203,7 @@ def save_reply(reply: GenerateReply, folder: str | Path) -> list[Path]:
         "checks": None if reply.checks is None else list(reply.checks),
         "chosen": reply.chosen,
         "compute_ms": reply.compute_ms,
+        "params": None if params is None else {k: list(v) for k, v in params.items()},
         "arrays": {p.stem: list(np.load(p).shape) for p in written},
     }
     if reply.robot is not None:
@@ -207,12 +215,14 @@ def save_reply(reply: GenerateReply, folder: str | Path) -> list[Path]:
     path = folder / "reply.json"
     path.write_text(json.dumps(meta, indent=2) + "\n")
     written.append(path)
-    written.append(plot_reply(reply, folder / "plot.png"))
+    written.append(plot_reply(reply, folder / "plot.png", params))
     return written
 
 
-def plot_reply(reply: GenerateReply, path: str | Path) -> Path:
-    """Plot a reply: the path (top view), attention over time, joints over time."""
+def plot_reply(
+    reply: GenerateReply, path: str | Path, params: Mapping[str, Sequence[float]] | None = None
+) -> Path:
+    """Plot a reply: the path (top view) with the frames, attention and joints over time."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -226,10 +236,19 @@ def plot_reply(reply: GenerateReply, path: str | Path) -> Path:
             ax.plot(s[:, 0], s[:, 1], color="0.75", lw=0.8)
     traj = reply.trajectory
     ax.plot(traj[:, 0], traj[:, 1], color="C0", lw=2, label=f"v{reply.version}")
-    ax.plot(*traj[0, :2], "o", color="C2", label="start")
-    ax.plot(*traj[-1, :2], "s", color="C3", label="end")
+    ax.plot(*traj[0, :2], "o", color="C2", label="first point")
+    ax.plot(*traj[-1, :2], "s", color="C3", label="last point")
     ax.set(aspect="equal", xlabel=f"x [{reply.units}]", ylabel=f"y [{reply.units}]")
     ax.set_title(f"{reply.skill} (top view)")
+    for k, (name, values) in enumerate((params or {}).items()):
+        x, y = values[0], values[1]
+        ax.plot(x, y, "+", color=f"C{k + 4}", ms=10, mew=2, label=f"frame {name}")
+        if len(values) == 3:  # pose2d: an arrow along the frame's x axis
+            span = np.ptp(traj[:, :2], axis=0).max() or 1.0
+            dx, dy = np.cos(values[2]), np.sin(values[2])
+            ax.arrow(
+                x, y, 0.08 * span * dx, 0.08 * span * dy, color=f"C{k + 4}", width=0.004 * span
+            )
     ax.legend(loc="best", fontsize=8)
     col = 1
     if reply.attention is not None:
