@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 import uuid
 from collections import defaultdict
 from collections.abc import Callable, Mapping
@@ -189,8 +190,9 @@ class SkillServer:
         self._entities.clear()
         for _ in self._workers:
             self._queue.put(_STOP)
+        deadline = time.monotonic() + 0.5  # a worker deep in a long IK is not waited for
         for t in self._workers:
-            t.join(timeout=2.0)
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
         self._workers.clear()
         while True:
             try:
