@@ -17,6 +17,7 @@ raises `no_server`.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -39,6 +40,7 @@ from .wire import (
 __all__ = ["SkillClient"]
 
 _ENCODING = zenoh.Encoding(ENCODING)
+_RETRIED = (ErrorCode.OVERLOADED, ErrorCode.TIMEOUT)
 
 
 class SkillClient:
@@ -55,6 +57,9 @@ class SkillClient:
             `tcp/127.0.0.1:7447`.
         namespace: The servers' key namespace.
         timeout: Seconds to wait for an answer.
+        retries: How many times to ask again after `overloaded` or `timeout` (every
+            query is idempotent), waiting 50 ms, 100 ms, 200 ms, ... in between; with
+            several replicas the repeat reaches whichever Zenoh routes it to.
 
     Raises:
         WireError: `no_server` when a client-mode session finds nothing to connect to.
@@ -68,9 +73,11 @@ class SkillClient:
         connect: Sequence[str] = (DEFAULT_ENDPOINT,),
         namespace: str = "salat",
         timeout: float = 10.0,
+        retries: int = 0,
     ) -> None:
         self.keys = Keys(namespace)
         self.timeout = float(timeout)
+        self.retries = int(retries)
         self._owned = session is None
         if session is None:
             config = config or session_config(mode="client", connect=connect)
@@ -163,6 +170,16 @@ class SkillClient:
         return self._get(key, payload)
 
     def _get(self, key: str, payload: bytes | None = None) -> dict[str, Any]:
+        for attempt in range(self.retries + 1):
+            try:
+                return self._get_once(key, payload)
+            except WireError as exc:
+                if exc.code not in _RETRIED or attempt == self.retries:
+                    raise
+            time.sleep(0.05 * 2**attempt)
+        raise AssertionError("unreachable")  # the loop returns or raises
+
+    def _get_once(self, key: str, payload: bytes | None) -> dict[str, Any]:
         # A declared querier per key: a bare `session.get` declares one on every call,
         # which costs about as much as the loopback round trip itself.
         querier = self._queriers.get(key)

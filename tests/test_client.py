@@ -11,7 +11,7 @@ from service_helpers import free_port
 from salat_service.client import SkillClient
 from salat_service.errors import ConfigError
 from salat_service.network import session_config
-from salat_service.wire import ErrorCode, WireError
+from salat_service.wire import ErrorCode, WireError, pack
 
 
 @pytest.fixture
@@ -83,3 +83,25 @@ def test_bad_names_and_configs_are_refused_before_sending(peer) -> None:
         session_config(mode="satellite")
     with pytest.raises(ConfigError, match="not a valid Zenoh config"):
         session_config(config_file="/nonexistent/zenoh.json5")
+
+
+def test_retries_after_overloaded(peer: tuple[str, zenoh.Session]) -> None:
+    endpoint, session = peer
+    calls = []
+
+    def busy_then_ok(query: zenoh.Query) -> None:
+        calls.append(1)
+        with query:
+            if len(calls) <= 2:  # busy twice, then answers
+                error = WireError(ErrorCode.OVERLOADED, "busy")
+                query.reply_err(error.to_payload())
+            else:
+                query.reply(query.key_expr, pack({"skills": []}))
+
+    with session.declare_queryable("salat/skills", busy_then_ok):
+        with SkillClient(connect=[endpoint], timeout=5) as client:
+            with pytest.raises(WireError, match="overloaded: busy"):
+                client.skills()  # no retries by default
+        with SkillClient(connect=[endpoint], timeout=5, retries=2) as client:
+            assert client.skills() == []
+    assert len(calls) == 3
