@@ -309,7 +309,7 @@ def test_bench_router_measures_every_topology_without_errors() -> None:
     from salat_service.cli.bench_router import TOPOLOGIES, format_router_table, run_router_bench
 
     rows, notes = run_router_bench(n=5)
-    assert [(r.path, r.errors) for r in rows] == [(t, 0) for t in TOPOLOGIES for _ in range(2)]
+    assert [(r.path, r.errors) for r in rows] == [(t, {}) for t in TOPOLOGIES for _ in range(2)]
     assert all(r.p50_ms > 0 for r in rows)
     table = format_router_table(rows, notes)
     assert "The router, TLS+mTLS+logins+ACL path adds" in table

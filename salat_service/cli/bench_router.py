@@ -233,10 +233,11 @@ def format_router_table(rows: list[BenchRow], notes: list[str]) -> str:
         "| case | topology | p50 [ms] | p99 [ms] | answers/s | errors |",
         "| --- | --- | ---: | ---: | ---: | ---: |",
     ]
-    lines += [
-        f"| {r.case} | {r.path} | {r.p50_ms:.3f} | {r.p99_ms:.3f} | {r.rate:.0f} | {r.errors} |"
-        for r in rows
-    ]
+    for r in rows:
+        errors = ", ".join(f"{n} {code}" for code, n in sorted(r.errors.items())) or "0"
+        lines.append(
+            f"| {r.case} | {r.path} | {r.p50_ms:.3f} | {r.p99_ms:.3f} | {r.rate:.0f} | {errors} |"
+        )
     direct = {r.case: r.p50_ms for r in rows if r.path == TOPOLOGIES[0]}
     lines.append("")
     lines += [
