@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -90,6 +90,40 @@ class SkillClient:
         self.session = session
         self._queriers: dict[str, zenoh.Querier] = {}
         self._lock = threading.Lock()
+
+    @classmethod
+    def when_ready(
+        cls,
+        *,
+        wait: float = 30.0,
+        alive: Callable[[], bool] | None = None,
+        **kwargs: Any,
+    ) -> SkillClient:
+        """A client, once a server answers it (for a server that is just starting).
+
+        Args:
+            wait: Seconds to keep trying, every 50 ms.
+            alive: Checked before every try (e.g. "the server process still runs");
+                when it says False, give up at once.
+            **kwargs: `SkillClient` arguments.
+
+        Raises:
+            WireError: `no_server` when no server answered in time, or `alive` said False.
+        """
+        deadline = time.monotonic() + wait
+        while alive is None or alive():
+            client = None
+            try:
+                client = cls(**kwargs)
+                client.skills()
+                return client
+            except WireError:
+                if client is not None:
+                    client.close()
+                if time.monotonic() > deadline:
+                    break
+                time.sleep(0.05)
+        raise WireError(ErrorCode.NO_SERVER, f"no skill server answered within {wait:g} s")
 
     def __enter__(self) -> SkillClient:
         return self

@@ -40,17 +40,15 @@ def connect(
     endpoint: str, proc: subprocess.Popen, timeout: float = 5.0, namespace: str = "salat"
 ) -> SkillClient:
     """A client of the server process, once the process listens and answers."""
-    deadline = time.monotonic() + 30
-    while True:
-        assert proc.poll() is None, proc.stdout.read()
-        try:
-            client = SkillClient(connect=[endpoint], timeout=timeout, namespace=namespace)
-            client.skills()
-            return client
-        except WireError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
+    try:
+        return SkillClient.when_ready(
+            alive=lambda: proc.poll() is None,
+            connect=[endpoint],
+            timeout=timeout,
+            namespace=namespace,
+        )
+    except WireError:
+        raise AssertionError(f"the server did not come up:\n{stop(proc)}") from None
 
 
 def stop(proc: subprocess.Popen) -> str:
@@ -239,19 +237,16 @@ def test_not_trained_answers_at_once_with_progress(client: SkillClient) -> None:
     assert err.details["progress"]["fraction"] == 0.0
 
 
-def test_64_concurrent_clients(server: tuple[str, subprocess.Popen]) -> None:
-    endpoint, _ = server
-    clients = [SkillClient(connect=[endpoint], timeout=30) for _ in range(64)]
-    barrier = threading.Barrier(64)
+def at_once(endpoint: str, n: int, ask) -> list[str]:
+    """`ask(client, i)` from n clients (own sessions) released together; outcome per client."""
+    clients = [SkillClient(connect=[endpoint], timeout=60) for _ in range(n)]
+    barrier = threading.Barrier(n)
     outcomes: list[str] = []
 
     def one(c: SkillClient, i: int) -> None:
         barrier.wait()
-        query = {"start": [1.0, 1.0, 0.3], "goal": [12.0 + i / 64, 12.0, 3.5]}
         try:
-            reply = c.generate("line", query, robot="panda" if i % 4 == 0 else None)
-            good = abs(reply.trajectory[-1, 0] - query["goal"][0]) < 1.0
-            outcomes.append("ok" if good else "wrong answer")
+            outcomes.append(ask(c, i))
         except WireError as exc:
             outcomes.append(exc.code.value)
 
@@ -260,11 +255,23 @@ def test_64_concurrent_clients(server: tuple[str, subprocess.Popen]) -> None:
         for t in threads:
             t.start()
         for t in threads:
-            t.join(60)
+            t.join(120)
     finally:
         for c in clients:
             c.close()
-    assert len(outcomes) == 64
+    assert len(outcomes) == n
+    return outcomes
+
+
+def test_64_concurrent_clients(server: tuple[str, subprocess.Popen]) -> None:
+    endpoint, _ = server
+
+    def ask(c: SkillClient, i: int) -> str:
+        query = {"start": [1.0, 1.0, 0.3], "goal": [12.0 + i / 64, 12.0, 3.5]}
+        reply = c.generate("line", query, robot="panda" if i % 4 == 0 else None)
+        return "ok" if abs(reply.trajectory[-1, 0] - query["goal"][0]) < 1.0 else "wrong answer"
+
+    outcomes = at_once(endpoint, 64, ask)
     assert set(outcomes) <= {"ok", "overloaded"}, outcomes
     assert outcomes.count("ok") >= 16  # the queue holds 16, and the workers drain it
     with SkillClient(connect=[endpoint]) as c:
@@ -322,27 +329,13 @@ def test_serve_trains_in_the_background_and_stops_on_sigterm(tmp_path: Path) -> 
 
 def test_full_queue_answers_overloaded_at_once(server: tuple[str, subprocess.Popen]) -> None:
     endpoint, _ = server
-    clients = [SkillClient(connect=[endpoint], timeout=60) for _ in range(24)]
-    barrier = threading.Barrier(len(clients))
-    outcomes: list[str] = []
 
-    def slow(c: SkillClient) -> None:
-        barrier.wait()
-        try:  # long joint trajectories keep both workers busy while the others arrive
-            c.generate("line", QUERY, robot="panda", n_steps=3000)
-            outcomes.append("ok")
-        except WireError as exc:
-            outcomes.append(exc.code.value)
+    def slow(c: SkillClient, _i: int) -> str:
+        # Long joint trajectories keep both workers busy while the others arrive.
+        c.generate("line", QUERY, robot="panda", n_steps=3000)
+        return "ok"
 
-    threads = [threading.Thread(target=slow, args=(c,)) for c in clients]
-    try:
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(120)
-    finally:
-        for c in clients:
-            c.close()
+    outcomes = at_once(endpoint, 24, slow)
     assert sorted(set(outcomes)) == ["ok", "overloaded"], outcomes
     assert outcomes.count("ok") <= 16 + 2  # the queue bound (16), plus any finished meanwhile
     with SkillClient(connect=[endpoint]) as c:

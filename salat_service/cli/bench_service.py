@@ -173,6 +173,7 @@ def run_service_bench(
         log: Progress messages.
     """
     from ..bench import profile, sample_queries
+    from ..client import SkillClient
     from ..server import ServeOptions, ServerConfig
     from ..service import SkillService
 
@@ -219,7 +220,9 @@ def run_service_bench(
         proc = ctx.Process(target=_server_main, args=(options, stop), daemon=True)
         proc.start()
         try:
-            client = _connect(endpoint, proc)
+            client = SkillClient.when_ready(
+                wait=60, alive=proc.is_alive, connect=[endpoint], timeout=30
+            )
             with client:
 
                 def remote_planar(i: int) -> Any:
@@ -242,23 +245,6 @@ def run_service_bench(
             if proc.is_alive():
                 proc.kill()
     return rows, notes
-
-
-def _connect(endpoint: str, proc: Any) -> Any:
-    from ..client import SkillClient
-
-    deadline = time.monotonic() + 60
-    while True:
-        if not proc.is_alive():
-            raise ConfigError("the bench server process died at start; see its log above")
-        try:
-            client = SkillClient(connect=[endpoint], timeout=30)
-            client.skills()
-            return client
-        except WireError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.1)
 
 
 def _concurrent(
