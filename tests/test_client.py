@@ -109,7 +109,7 @@ def test_retries_after_overloaded(peer: tuple[str, zenoh.Session]) -> None:
 
 def test_when_ready_gives_up(peer: tuple[str, zenoh.Session]) -> None:
     endpoint, _ = peer  # a peer with no skill server behind it
-    with pytest.raises(WireError, match="no skill server answered within 0.2 s"):
+    with pytest.raises(WireError, match=r"no skill server answered within 0\.2 s"):
         SkillClient.when_ready(wait=0.2, connect=[endpoint], timeout=1)
     with pytest.raises(WireError) as info:
         SkillClient.when_ready(alive=lambda: False, connect=[endpoint])
