@@ -33,7 +33,14 @@ from typing import Any
 import numpy as np
 
 from .demos import Demonstration, stack_demos
-from .errors import ConfigError, DatasetError, ModelFormatError, SalatError, choices
+from .errors import (
+    ConfigError,
+    DatasetError,
+    InputError,
+    ModelFormatError,
+    SalatError,
+    choices,
+)
 from .models import Progress, SkillModel, load_model, make_model
 from .skills import SkillSpec
 
@@ -178,22 +185,21 @@ def training_demos(
 
 
 def _synthetic_demos(spec: SkillSpec) -> list[Demonstration]:
+    from .bench import EXPERIMENTS, sample_queries
+    from .bench.profile import synthesize_profile
+    from .bench.synthetic import synthesize
+
     tr = spec.training
     n = tr.n_demos or tr.synthetic_queries
-    try:
-        if tr.dataset == "profile_transfer":
-            from .bench.profile import synthesize_profile
-
-            return list(synthesize_profile(n, seed=tr.seed))[:n]
-        from .bench import sample_queries
-        from .bench.synthetic import synthesize
-
-        queries = sample_queries(tr.dataset, "train", n, seed=tr.seed)
-        return synthesize(tr.dataset, queries, tr.seed, n_steps=spec.n_steps)
-    except ImportError as exc:
+    if tr.dataset == "profile_transfer":
+        return synthesize_profile(n, seed=tr.seed)
+    if tr.dataset not in EXPERIMENTS:
         raise DatasetError(
-            f"skill {spec.name!r}: no synthetic demonstrator for {tr.dataset!r} ({exc})"
-        ) from exc
+            f"skill {spec.name!r}: no synthetic demonstrator {tr.dataset!r}; valid: "
+            f"{choices([*EXPERIMENTS, 'profile_transfer'])}"
+        )
+    queries = sample_queries(tr.dataset, "train", n, seed=tr.seed)
+    return synthesize(tr.dataset, queries, tr.seed, n_steps=spec.n_steps)
 
 
 def train_skill(
@@ -218,8 +224,6 @@ def train_skill(
     Raises:
         InputError: Demonstrations that do not match the skill's frames or dimension.
     """
-    from .errors import InputError
-
     if not demos:
         raise InputError(f"skill {spec.name!r}: no demonstrations to train on")
     bad = [i for i, d in enumerate(demos) if d.dim != spec.dim]

@@ -151,7 +151,7 @@ class SkillService:
     def __init__(self, library: SkillLibrary, robots: RobotPool | None = None) -> None:
         self.library = library
         self.robots = robots if robots is not None else RobotPool()
-        self._checkers: dict[str, Checker | None] = {}
+        self._checkers: dict[str, Checker] = {}
 
     # ------------------------------------------------------------------ list / info
     def list_skills(self) -> dict[str, Any]:

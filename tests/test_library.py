@@ -7,7 +7,7 @@ import pytest
 from service_helpers import line_demos, line_spec
 
 from salat_service.bench import default_data_root
-from salat_service.errors import ConfigError, InputError
+from salat_service.errors import ConfigError, DatasetError, InputError
 from salat_service.library import (
     NotTrainedError,
     SkillLibrary,
@@ -212,3 +212,8 @@ def test_profile_transfer_trains_on_the_two_mode_demonstrator() -> None:
     assert len(demos) == 16 and source.startswith("synthetic profile_transfer: 16")
     assert {d.meta.extra["mode"] for d in demos} == {"+1", "-1"}
     assert all(d.dim == 3 and d.times is not None for d in demos)
+
+
+def test_unknown_synthetic_demonstrator_is_named() -> None:
+    with pytest.raises(DatasetError, match="no synthetic demonstrator 'line'; valid: docker"):
+        training_demos(line_spec())
