@@ -313,3 +313,26 @@ def test_bench_router_measures_every_topology_without_errors() -> None:
     assert all(r.p50_ms > 0 for r in rows)
     table = format_router_table(rows, notes)
     assert "The router, TLS+mTLS+logins+ACL path adds" in table
+
+
+def test_execute_commands_every_waypoint_in_order_at_its_time() -> None:
+    import numpy as np
+
+    from salat_service.controller import execute
+    from salat_service.errors import ConfigError
+    from salat_service.wire import RobotTrajectory
+
+    times = np.linspace(0.0, 0.1, 11)
+    q = np.arange(22.0).reshape(11, 2)
+    traj = RobotTrajectory(
+        "panda", ("j1", "j2"), q, times, np.zeros((11, 3)), np.zeros((11, 4)),
+        np.zeros(11), np.zeros(11), True,
+    )  # fmt: skip
+    started = time.monotonic()
+    seen: list[tuple[float, float, list[float]]] = []
+    execute(traj, command=lambda t, qi: seen.append((time.monotonic() - started, t, list(qi))))
+    assert [s[1] for s in seen] == list(times)
+    assert [s[2] for s in seen] == q.tolist()
+    assert all(wall >= t for wall, t, _ in seen)  # never ahead of its time stamp
+    with pytest.raises(ConfigError, match="speed must be positive"):
+        execute(traj, speed=0.0)

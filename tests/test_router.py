@@ -246,3 +246,25 @@ def test_clients_that_start_before_the_server_reach_it_once_it_is_up(cell: Cell)
     assert before == []
     assert answers == [b"late"]
     assert got == ["salat/teleop/docker/late"]
+
+
+def test_config_errors_name_the_item_or_the_file(tmp_path: Path) -> None:
+    from salat_service.errors import ConfigError
+    from salat_service.router import client_config, router_config
+
+    with pytest.raises(ConfigError, match="'listen/endpoints': expected KEY:VALUE"):
+        router_config(overrides=["listen/endpoints"])
+    with pytest.raises(ConfigError, match="override 'mode:\"nonsense\"'"):
+        router_config(overrides=['mode:"nonsense"'])
+    with pytest.raises(ConfigError, match="mode is 'client'"):
+        router_config(overrides=['mode:"client"'])
+    missing = tmp_path / "nope.pem"
+    with pytest.raises(ConfigError, match=f"connect_private_key '{missing}' does not exist"):
+        client_config(
+            DEPLOY / "robot.json5",
+            [
+                f'transport/link/tls/root_ca_certificate:"{DEPLOY / "users.txt"}"',
+                f'transport/link/tls/connect_certificate:"{DEPLOY / "users.txt"}"',
+                f'transport/link/tls/connect_private_key:"{missing}"',
+            ],
+        )
