@@ -61,14 +61,6 @@ class Deployment:
             return [d.demo_id for d in store.list(skill)]
 
 
-def wait_ready(proc: subprocess.Popen, ready: callable, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not ready():
-        assert proc.poll() is None, proc.communicate()[0]
-        assert time.monotonic() < deadline, "process did not become ready"
-        time.sleep(0.1)
-
-
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
     root = tmp_path_factory.mktemp("deploy")
@@ -97,15 +89,9 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
     deployment = Deployment(cell, server, teleop, teleop_data, seen_file, skills, data)
     try:
         assert teleop.stdout.readline().strip() == "ready", teleop.communicate()[0]
-
-        def answers() -> bool:
-            try:
-                with deployment.client("robot") as robot:
-                    return len(robot.skills()) == 2
-            except WireError:
-                return False
-
-        wait_ready(server, answers)
+        SkillClient.when_ready(
+            wait=60.0, alive=lambda: server.poll() is None, config=cell.zconfig("robot")
+        ).close()
         yield deployment
     finally:
         outs = [stop(p) for p in (teleop, server)]

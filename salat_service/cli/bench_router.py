@@ -74,26 +74,19 @@ def _stop(procs: Sequence[subprocess.Popen]) -> None:
             proc.kill()
 
 
-def _client(conf_of: Callable[[], Any], procs: Sequence[subprocess.Popen]) -> SkillClient:
-    """A client once the server answers the skill list (processes take seconds to start)."""
-    deadline = time.monotonic() + 60
-    while True:
+def _client(conf: Any, procs: Sequence[subprocess.Popen]) -> SkillClient:
+    """A client once the server answers (its processes take seconds to start)."""
+    try:
+        return SkillClient.when_ready(
+            wait=60.0, alive=lambda: all(p.poll() is None for p in procs), config=conf
+        )
+    except WireError:
         for proc in procs:
             if proc.poll() is not None:
-                raise ConfigError(f"a bench process exited: {proc.communicate()[1][-2000:]}")
-        try:
-            client = SkillClient(config=conf_of(), timeout=10.0)
-        except WireError:
-            client = None
-        if client is not None:
-            try:
-                client.skills()
-                return client
-            except WireError:
-                client.close()
-        if time.monotonic() > deadline:
-            raise ConfigError("the bench's skill server did not answer within 60 s")
-        time.sleep(0.1)
+                raise ConfigError(
+                    f"a bench process exited: {proc.communicate()[1][-2000:]}"
+                ) from None
+        raise
 
 
 def _wait_port(port: int, proc: subprocess.Popen) -> None:
@@ -122,8 +115,7 @@ def _topology(name: str, work: Path) -> Iterator[SkillClient]:
             endpoint = f"tcp/127.0.0.1:{port}"
             procs.append(_salat("serve", "--listen", endpoint, *data))
 
-            def conf() -> Any:
-                return client_config(connect=[endpoint])
+            conf = client_config(connect=[endpoint])
 
         elif name == "router, tcp":
             endpoint = f"tcp/127.0.0.1:{port}"
@@ -131,8 +123,7 @@ def _topology(name: str, work: Path) -> Iterator[SkillClient]:
             _wait_port(port, procs[0])
             procs.append(_salat("serve", "--mode", "client", "--connect", endpoint, *data))
 
-            def conf() -> Any:
-                return client_config(connect=[endpoint])
+            conf = client_config(connect=[endpoint])
 
         else:
             certs = work / "certs"
@@ -178,8 +169,7 @@ def _topology(name: str, work: Path) -> Iterator[SkillClient]:
             server_file.write_text(str(role("server")))
             procs.append(_salat("serve", "--config", str(server_file), *data))
 
-            def conf() -> Any:
-                return role("robot")
+            conf = role("robot")
 
         with _client(conf, procs) as client:
             yield client
