@@ -21,7 +21,9 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import multiprocessing
 import os
+import queue
 import tempfile
 import threading
 import time
@@ -32,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from . import errors as errors_module
 from .demos import Demonstration, stack_demos
 from .errors import (
     ConfigError,
@@ -54,6 +57,7 @@ __all__ = [
     "UnknownSkillError",
     "default_data_dir",
     "train_skill",
+    "train_spawned",
     "training_demos",
 ]
 
@@ -235,6 +239,95 @@ def train_skill(
     A, b = spec.task.frames_from_params(params)
     model = make_model(spec.model.kind, spec.model.config())
     return model.fit(trajectories, A, b, progress=progress)
+
+
+def train_spawned(
+    spec: SkillSpec,
+    demos: Sequence[Demonstration],
+    *,
+    progress: Callable[[Progress], None] | None = None,
+    cancel: threading.Event | None = None,
+    niceness: int = 10,
+) -> SkillModel:
+    """`train_skill` in a spawned child process (never forked: the parent may hold Zenoh).
+
+    The child runs at `niceness` more than the parent, sends its progress events back and
+    saves the model to a temporary file, which the parent loads.
+
+    Args:
+        spec: The skill.
+        demos: Its demonstrations.
+        progress: Called in this process with the child's `Progress` events; an
+            exception it raises (e.g. `TrainingCancelled`) stops the child.
+        cancel: When set, the child is terminated and `TrainingCancelled` raised.
+        niceness: Added to the child's nice value.
+
+    Returns:
+        The fitted model.
+
+    Raises:
+        TrainingCancelled: `cancel` was set.
+        SalatError: The child failed (the same error type when it is one of ours) or died.
+    """
+    ctx = multiprocessing.get_context("spawn")
+    events = ctx.Queue()
+    with tempfile.TemporaryDirectory(prefix="salat-train-") as tmp:
+        path = Path(tmp) / "model.safetensors"
+        child = ctx.Process(
+            target=_train_child,
+            args=(spec, list(demos), str(path), events, niceness),
+            name=f"salat-train-{spec.name}",
+            daemon=True,
+        )
+        child.start()
+        try:
+            while True:
+                if cancel is not None and cancel.is_set():
+                    raise TrainingCancelled(f"training of {spec.name!r} cancelled")
+                try:
+                    kind, payload = events.get(timeout=0.1)
+                except queue.Empty:
+                    if not child.is_alive():
+                        raise SalatError(
+                            f"training process of {spec.name!r} died (exit code {child.exitcode})"
+                        ) from None
+                    continue
+                if kind == "progress" and progress is not None:
+                    progress(Progress(*payload))
+                elif kind == "error":
+                    type_name, message = payload
+                    error_type = getattr(errors_module, type_name, None)
+                    if not (isinstance(error_type, type) and issubclass(error_type, SalatError)):
+                        error_type, message = SalatError, f"{type_name}: {message}"
+                    raise error_type(message)
+                elif kind == "done":
+                    break
+            child.join(timeout=10)
+            return load_model(path)
+        finally:
+            if child.is_alive():
+                child.terminate()
+                child.join(timeout=2)
+
+
+def _train_child(
+    spec: SkillSpec, demos: list[Demonstration], path: str, events: Any, niceness: int
+) -> None:
+    """Body of the `train_spawned` child process."""
+    try:
+        os.nice(niceness)
+    except OSError:  # not allowed here: train at the parent's priority
+        pass
+    try:
+        model = train_skill(
+            spec,
+            demos,
+            progress=lambda e: events.put(("progress", (e.stage, e.step, e.total, e.loss))),
+        )
+        model.save(path)
+        events.put(("done", None))
+    except Exception as exc:
+        events.put(("error", (type(exc).__name__, str(exc))))
 
 
 # ---------------------------------------------------------------------------- files
@@ -513,6 +606,7 @@ class SkillLibrary:
         demos: Sequence[Demonstration] | None = None,
         *,
         progress: Callable[[str, Progress], None] | None = None,
+        spawn: bool = False,
     ) -> ModelVersion:
         """Train a new version of a skill (blocking) and make it current.
 
@@ -520,6 +614,8 @@ class SkillLibrary:
             name: The skill.
             demos: Demonstrations; default `training_demos(spec)`.
             progress: Called with `(skill, Progress)` events besides the status update.
+            spawn: Train in a spawned child process at lower priority (`train_spawned`),
+                so that a serving process keeps its cores and its GIL for queries.
 
         Returns:
             The new version.
@@ -547,7 +643,10 @@ class SkillLibrary:
             source = "given"
             if demos is None:
                 demos, source = training_demos(spec)
-            model = train_skill(spec, demos, progress=report)
+            if spawn:
+                model = train_spawned(spec, demos, progress=report, cancel=self._closing)
+            else:
+                model = train_skill(spec, demos, progress=report)
             mv = self.add_version(
                 name,
                 model,
@@ -564,5 +663,5 @@ class SkillLibrary:
         return mv
 
     def close(self) -> None:
-        """Stop training runs at their next progress event."""
+        """Stop training: in-process runs at their next progress event, spawned ones now."""
         self._closing.set()

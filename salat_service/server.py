@@ -376,10 +376,10 @@ class ServeOptions:
 def serve(options: ServeOptions, stop: threading.Event) -> None:
     """Load the skills, start the server, train what is missing, serve until `stop` is set.
 
-    Skills without a model answer `not_trained` (with progress) while they train on a
-    background thread (named `TRAINING_THREAD`), one after another. On stop, training is
-    cancelled at its next progress event; if that does not come within half a second,
-    the thread is still alive when this returns (see `salat serve`).
+    Skills without a model answer `not_trained` (with progress) while they train, one
+    after another, each in a spawned lower-priority process driven by a background thread
+    (named `TRAINING_THREAD`), so that queries keep this process's GIL. On stop, the
+    training process is terminated.
     """
     from .library import SkillLibrary
     from .skills import load_skills
@@ -434,7 +434,7 @@ def _train_all(library: Any, names: list[str], progress: bool) -> None:
             bar.refresh()
 
         try:
-            mv = library.train(name, progress=show)
+            mv = library.train(name, progress=show, spawn=True)
             log.info("skill %s: version %d trained (%s)", name, mv.version, mv.meta["source"])
         except TrainingCancelled:
             return

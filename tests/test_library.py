@@ -15,6 +15,7 @@ from salat_service.library import (
     UnknownSkillError,
     default_data_dir,
     train_skill,
+    train_spawned,
     training_demos,
 )
 from salat_service.models import Progress, load_model
@@ -217,3 +218,21 @@ def test_profile_transfer_trains_on_the_two_mode_demonstrator() -> None:
 def test_unknown_synthetic_demonstrator_is_named() -> None:
     with pytest.raises(DatasetError, match="no synthetic demonstrator 'line'; valid: docker"):
         training_demos(line_spec())
+
+
+def test_spawned_training_reports_progress_and_stores_the_version(tmp_path: Path) -> None:
+    lib = SkillLibrary({"line": line_spec()}, tmp_path)
+    events: list[Progress] = []
+    mv = lib.train("line", line_demos(), spawn=True, progress=lambda _s, e: events.append(e))
+    assert mv.version == 1 and lib.current("line") is mv and events and events[-1].step > 0
+    same = train_skill(line_spec(), line_demos())  # the child ran the same function
+    np.testing.assert_allclose(generate(mv), generate(same), atol=1e-9)
+
+
+def test_spawned_training_errors_and_cancel(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="is 3D; demonstration 0 is 2D"):
+        train_spawned(line_spec(dim=3), line_demos(3))
+    cancel = threading.Event()
+    cancel.set()
+    with pytest.raises(TrainingCancelled):
+        train_spawned(line_spec(), line_demos(), cancel=cancel)

@@ -76,10 +76,9 @@ def _run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     serve(options, stop)
-    # Everything is closed and every file written (model versions atomically) by now.
-    # Leave without interpreter teardown: with torch loaded it takes 0.3 s idle and
-    # seconds on a loaded machine, and a training epoch still running in torch (it
-    # cannot be interrupted) would make it abort the process.
+    # Everything is closed, training processes are terminated and every file is written
+    # (model versions atomically) by now. Leave without interpreter teardown: with torch
+    # loaded it takes 0.3 s idle and seconds on a loaded machine.
     logging.shutdown()
     sys.stdout.flush()
     sys.stderr.flush()
