@@ -127,7 +127,7 @@ class SkillServer:
         self.keys = Keys(self.config.namespace)
         self._zenoh_config = zenoh_config
         self._handlers = dict(handlers or {})
-        self._queue: queue.Queue = queue.Queue()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()  # bounded by _admit
         self._workers: list[threading.Thread] = []
         self._entities: list[Any] = []
         self._session: zenoh.Session | None = None
