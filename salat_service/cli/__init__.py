@@ -2,7 +2,8 @@
 
 Every module `salat_service/cli/<verb>.py` defines `register(subparsers)`, which adds its
 parser and sets `func(args) -> int`. Modules named `bench_<what>.py` register under
-`salat bench <what>`. Modules are discovered, so adding a verb touches no other file.
+`salat bench <what>`. Modules are discovered, so adding a verb touches no other file;
+`python -m salat_service.cli` runs the same entry point as `salat`.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = verbs.add_parser("bench", help="benchmarks (docker success rates, service latency)")
     benches = bench.add_subparsers(dest="bench", metavar="WHAT", required=True)
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):  # __main__ and private helpers are not verbs
+            continue
         module = importlib.import_module(f"{__name__}.{info.name}")
         target = benches if info.name.startswith("bench_") else verbs
         module.register(target)
