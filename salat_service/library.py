@@ -463,9 +463,21 @@ class SkillLibrary:
             return TrainingStatus(**vars(s))
 
     def add_version(
-        self, name: str, model: SkillModel, meta: Mapping[str, Any] | None = None
+        self,
+        name: str,
+        model: SkillModel,
+        meta: Mapping[str, Any] | None = None,
+        *,
+        activate: bool = True,
     ) -> ModelVersion:
-        """Store a fitted model as the skill's next version and make it current.
+        """Store a fitted model as the skill's next version and (by default) make it current.
+
+        Args:
+            name: The skill.
+            model: The fitted model.
+            meta: Extra metadata for the version's JSON file.
+            activate: Make it current; `False` keeps it aside (stored, listed in
+                `history`, available to `activate`).
 
         Returns:
             The new version.
@@ -492,8 +504,32 @@ class SkillLibrary:
             }
             _write_atomic(path.with_suffix(".json"), json.dumps(info, indent=1))
             mv = ModelVersion(name, version, model, info)
-            self._swap(mv)
+            if activate:
+                self._swap(mv)
             return mv
+
+    def version_meta(self, name: str, version: int) -> dict[str, Any]:
+        """The metadata stored with a version (`{}` if its JSON file is missing)."""
+        path = self.model_path(name, version).with_suffix(".json")
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    def history(self, name: str) -> list[dict[str, Any]]:
+        """Every stored version, oldest first.
+
+        Each entry holds the version's scalar metadata, `current`, its `evaluation` when it
+        was judged, and `rejected` (why) for a version kept aside.
+        """
+        mv = self._current.get(name)
+        out = []
+        for version in self.versions(name):
+            meta = self.version_meta(name, version)
+            entry = {k: v for k, v in meta.items() if isinstance(v, str | int | float | bool)}
+            entry["version"] = version
+            entry["current"] = mv is not None and mv.version == version
+            if isinstance(meta.get("evaluation"), Mapping):
+                entry["evaluation"] = dict(meta["evaluation"])
+            out.append(entry)
+        return out
 
     def activate(self, name: str, version: int) -> ModelVersion:
         """Make a stored version current (a rollback when it is older).
@@ -530,9 +566,11 @@ class SkillLibrary:
         """Call `listener(skill, event)` on every event.
 
         Events are maps: `{"event": "version", "version", "kind", "sha256"}` when a
-        version becomes current, and `{"event": "training", **TrainingStatus.to_dict()}`
-        when training starts, progresses, ends or fails. Listeners run on the thread that
-        caused the event and must return quickly; their exceptions are logged, not raised.
+        version becomes current, `{"event": "training", **TrainingStatus.to_dict()}`
+        when training starts, progresses, ends or fails, and `{"event": "rejected",
+        "version", "reason"}` when a candidate is kept aside (see `train`'s `judge`).
+        Listeners run on the thread that caused the event and must return quickly; their
+        exceptions are logged, not raised.
         """
         self._listeners.append(listener)
 
@@ -607,6 +645,8 @@ class SkillLibrary:
         *,
         progress: Callable[[str, Progress], None] | None = None,
         spawn: bool = False,
+        judge: Callable[[SkillModel], tuple[bool, dict[str, Any]]] | None = None,
+        meta: Mapping[str, Any] | None = None,
     ) -> ModelVersion:
         """Train a new version of a skill (blocking) and make it current.
 
@@ -616,9 +656,15 @@ class SkillLibrary:
             progress: Called with `(skill, Progress)` events besides the status update.
             spawn: Train in a spawned child process at lower priority (`train_spawned`),
                 so that a serving process keeps its cores and its GIL for queries.
+            judge: Called with the fitted candidate before it is stored; returns whether
+                to swap it in and an evaluation map (kept in the version's metadata as
+                `evaluation`, with its `reason`). A candidate it refuses is stored as a
+                version kept aside, with `rejected` (the reason) in its metadata and a
+                `{"event": "rejected", "version", "reason"}` event.
+            meta: Extra metadata of the new version (e.g. `source`).
 
         Returns:
-            The new version.
+            The new version (not current when `judge` refused it).
 
         Raises:
             TrainingCancelled: `close()` was called meanwhile.
@@ -647,11 +693,23 @@ class SkillLibrary:
                 model = train_spawned(spec, demos, progress=report, cancel=self._closing)
             else:
                 model = train_skill(spec, demos, progress=report)
-            mv = self.add_version(
-                name,
-                model,
-                {"n_demos": len(demos), "source": source, "train_seconds": time.time() - started},
-            )
+            info: dict[str, Any] = {
+                "n_demos": len(demos),
+                "source": source,
+                "train_seconds": time.time() - started,
+                **(meta or {}),
+            }
+            swap = True
+            if judge is not None:
+                swap, evaluation = judge(model)
+                info["evaluation"] = evaluation
+                if not swap:
+                    info["rejected"] = str(evaluation.get("reason", "judged worse"))
+            mv = self.add_version(name, model, info, activate=swap)
+            if not swap:
+                self._emit(
+                    name, {"event": "rejected", "version": mv.version, "reason": info["rejected"]}
+                )
         except TrainingCancelled:
             self._set_status(name, TrainingStatus(state="idle"))
             raise
