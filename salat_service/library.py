@@ -5,6 +5,7 @@ Layout of the data folder (`--data-dir`, default `$SALAT_HOME` or `./.salat/`):
     <data>/models/<skill>/v000001.safetensors   a trained model (SkillModel file format)
     <data>/models/<skill>/v000001.json          its metadata (demos, source, hash, time)
     <data>/models/<skill>/current               the current version number
+    <data>/skills/<skill>.json                  a skill defined at run time (`define`)
 
 Every file is written to a temporary name and renamed, so a crash leaves either the old
 or the new state. In memory each skill's current `ModelVersion` is one reference that
@@ -56,6 +57,7 @@ __all__ = [
     "TrainingStatus",
     "UnknownSkillError",
     "default_data_dir",
+    "defined_specs",
     "train_skill",
     "train_spawned",
     "training_demos",
@@ -66,6 +68,7 @@ log = logging.getLogger(__name__)
 DATA_ENV = "SALAT_HOME"
 _MODEL_SUFFIX = ".safetensors"
 _CURRENT = "current"
+_DEFINED = "skills"
 
 
 class UnknownSkillError(SalatError, KeyError):
@@ -168,7 +171,7 @@ def training_demos(
     `salat-paper:<experiment>` reads the paper's human data when the dataset is there
     (`paper_root`, else `salat_service.bench.default_data_root()`), else asks the
     experiment's synthetic demonstrator; `synthetic:<name>` always asks the synthetic
-    demonstrator.
+    demonstrator; `teleop` has none (the skill learns from the demo store only).
 
     Returns:
         The demonstrations and a description of where they came from.
@@ -177,6 +180,8 @@ def training_demos(
         DatasetError: No source can produce them.
     """
     tr = spec.training
+    if tr.origin == "teleop":
+        return [], "no source demonstrations (live demonstrations only)"
     if tr.origin == "salat-paper":
         from .bench import default_data_root, load_paper_dataset
 
@@ -352,6 +357,26 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def defined_specs(data_dir: str | os.PathLike[str] | None = None) -> dict[str, SkillSpec]:
+    """The skills defined at run time (`SkillLibrary.define`) stored in a data folder.
+
+    Raises:
+        ConfigError: A stored definition that is not valid JSON or not a valid spec.
+    """
+    folder = (Path(data_dir) if data_dir is not None else default_data_dir()) / _DEFINED
+    specs = {}
+    for path in sorted(folder.glob("*.json")):
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{path}: cannot read the skill definition ({exc})") from None
+        spec = SkillSpec.from_dict(data, source=str(path))
+        if spec.name != path.stem:
+            raise ConfigError(f"{path}: name {spec.name!r} differs from its file name")
+        specs[spec.name] = spec
+    return specs
+
+
 # ---------------------------------------------------------------------------- library
 class SkillLibrary:
     """Skill specs and their trained model versions.
@@ -415,6 +440,24 @@ class SkillLibrary:
             self._specs[spec.name] = spec
             self._status[spec.name] = TrainingStatus()
             self._load_current(spec.name)
+
+    def define(self, spec: SkillSpec) -> None:
+        """Add a skill defined at run time and keep its definition in the data folder.
+
+        The definition goes to `<data>/skills/<name>.json` (read back by `defined_specs`),
+        so that it survives a restart; the skill starts with no version.
+
+        Raises:
+            ConfigError: A skill of that name exists (shipped or defined).
+        """
+        with self._lock:
+            if spec.name in self._specs:
+                where = self._specs[spec.name].source
+                raise ConfigError(f"skill {spec.name!r} exists already ({where})")
+            folder = self.data_dir / _DEFINED
+            folder.mkdir(parents=True, exist_ok=True)
+            _write_atomic(folder / f"{spec.name}.json", json.dumps(spec.to_dict(), indent=1))
+            self.add_skill(spec)
 
     # ------------------------------------------------------------------ versions
     def skill_dir(self, name: str) -> Path:

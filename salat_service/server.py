@@ -54,7 +54,6 @@ log = logging.getLogger(__name__)
 
 _STOP = object()
 _ENCODING = zenoh.Encoding(ENCODING)
-TRAINING_THREAD = "salat-training"
 
 
 @dataclass(frozen=True)
@@ -139,6 +138,17 @@ class SkillServer:
     def server_id(self) -> str:
         """The id in this server's liveliness token."""
         return str(self.config.server_id)
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The open Zenoh session (for services sharing it, e.g. teleop ingest).
+
+        Raises:
+            ConfigError: The server is not started or already closed.
+        """
+        if self._session is None:
+            raise ConfigError("the skill server is not running")
+        return self._session
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> SkillServer:
@@ -376,69 +386,59 @@ class ServeOptions:
 def serve(options: ServeOptions, stop: threading.Event) -> None:
     """Load the skills, start the server, train what is missing, serve until `stop` is set.
 
-    Skills without a model answer `not_trained` (with progress) while they train, one
-    after another, each in a spawned lower-priority process driven by a background thread
-    (named `TRAINING_THREAD`), so that queries keep this process's GIL. On stop, the
-    training process is terminated.
+    The process serves the shipped skills and those defined at run time (kept in the data
+    folder), hosts teleop ingest on the server's session (store `<data-dir>/demos.sqlite`,
+    recovered first: sessions a killed server left open are reported lost), and answers
+    the operations queryables (define, train, rollback, demos; `operations.Operations`).
+    Training, first and re-, runs in a spawned lower-priority process driven by one
+    background thread (`retrain.Retrainer`, thread `retrain.TRAINING_THREAD`), so that queries
+    keep this process's GIL; skills without a model answer `not_trained` meanwhile. On
+    stop, the training process is terminated.
     """
-    from .library import SkillLibrary
+    from .library import SkillLibrary, default_data_dir, defined_specs
+    from .operations import Operations
+    from .retrain import Retrainer
     from .skills import load_skills
+    from .store import DemoStore
+    from .teleop import TeleopService
 
-    library = SkillLibrary(load_skills(options.skills_dir), options.data_dir)
+    specs = load_skills(options.skills_dir)
+    data_dir = options.data_dir if options.data_dir is not None else default_data_dir()
+    for name, spec in defined_specs(data_dir).items():
+        if name in specs:
+            log.warning("skill %s (%s) is now shipped: serving the shipped one", name, spec.source)
+        else:
+            specs[name] = spec
+    library = SkillLibrary(specs, data_dir)
     zconf = options.zenoh_config()
     service = SkillService(library)
     for name in service.robots.names:  # load now, not on a robot's first query
         service.robots.get(name)
-    with SkillServer(service, zconf, options.server) as server:
-        where = f"listen {zconf.get_json('listen/endpoints')}, connect {list(options.connect)}"
-        log.info(
-            "server %s: %d skills (%s) on %s, data in %s",
-            server.server_id,
-            len(library.names),
-            ", ".join(library.names),
-            where,
-            library.data_dir,
-        )
-        todo = library.untrained() if options.train else []
-        trainer = None
-        if todo:
-            library.mark_queued(todo)
-            trainer = threading.Thread(
-                target=_train_all,
-                args=(library, todo, options.progress),
-                name=TRAINING_THREAD,
-                daemon=True,  # a shutdown must not wait for a whole training run
+    keys = Keys(options.server.namespace)
+    with DemoStore(library.data_dir) as store:
+        retrainer = Retrainer(library, store, progress=options.progress)
+        handlers = Operations(library, retrainer, store, keys).handlers()
+        with SkillServer(service, zconf, options.server, handlers=handlers) as server:
+            teleop = TeleopService(
+                server.session, library.spec, store, keys=keys, on_outcome=retrainer.on_outcome
             )
-            trainer.start()
-        stop.wait()
-        log.info("server %s: stopping", server.server_id)
-        library.close()  # training stops at its next progress event
-    if trainer is not None:
-        trainer.join(timeout=0.5)
-
-
-def _train_all(library: Any, names: list[str], progress: bool) -> None:
-    from tqdm import tqdm
-
-    from .library import TrainingCancelled
-
-    for name in names:
-        bar = tqdm(desc=f"training {name}", unit="step", disable=not progress, leave=True)
-
-        def show(_skill: str, event: Any, bar: Any = bar) -> None:
-            if bar.total != event.total:
-                bar.reset(total=event.total)
-            bar.n = event.step
-            loss = "" if event.loss is None else f" loss {event.loss:.4g}"
-            bar.set_postfix_str(f"{event.stage}{loss}", refresh=False)
-            bar.refresh()
-
-        try:
-            mv = library.train(name, progress=show, spawn=True)
-            log.info("skill %s: version %d trained (%s)", name, mv.version, mv.meta["source"])
-        except TrainingCancelled:
-            return
-        except Exception:
-            log.exception("skill %s: training failed", name)
-        finally:
-            bar.close()
+            lost = teleop.start()
+            if lost:
+                log.warning("%d teleop sessions cut off by the last stop: lost", len(lost))
+            where = f"listen {zconf.get_json('listen/endpoints')}, connect {list(options.connect)}"
+            log.info(
+                "server %s: %d skills (%s) on %s, data in %s",
+                server.server_id,
+                len(library.names),
+                ", ".join(library.names),
+                where,
+                library.data_dir,
+            )
+            retrainer.start(train_untrained=options.train)
+            try:
+                stop.wait()
+            finally:
+                log.info("server %s: stopping", server.server_id)
+                library.close()  # a training process is terminated now
+                retrainer.close()
+                teleop.close()

@@ -194,6 +194,7 @@ class SkillService:
             ],
             model={"kind": spec.model.kind, "settings": dict(spec.model.settings)},
             versions=self.library.versions(name),
+            history=self.library.history(name),
             check=None
             if spec.check is None
             else {"kind": spec.check.kind, "criterion": spec.check.criterion},

@@ -21,9 +21,12 @@ optional success checker, and how skill space is placed into a robot's base fram
     seed = 0
 
     [training]
-    source = "salat-paper:docker"       # or "synthetic:<demonstrator>"
+    source = "salat-paper:docker"       # or "synthetic:<demonstrator>", or "teleop"
     n_demos = 20
     synthetic_queries = 20              # demonstrations of the synthetic fallback
+    retrain_every = 8                   # optional: retrain after 8 new accepted demos
+    min_demos = 8                       # "teleop" skills: first training after 8 demos
+    holdout_every = 5                   # demos with a store id divisible by 5 are held out
 
     [check]                             # optional
     kind = "docker:docker"              # <checker>:<experiment>
@@ -71,7 +74,7 @@ __all__ = [
 ]
 
 SKILL_FILE = "skill.toml"
-TRAINING_SOURCES = ("salat-paper", "synthetic")
+TRAINING_SOURCES = ("salat-paper", "synthetic", "teleop")
 
 
 def _check_name(name: Any, what: str) -> str:
@@ -127,39 +130,60 @@ class ModelSpec:
 
 @dataclass(frozen=True)
 class TrainingSpec:
-    """Where a skill's first demonstrations come from.
+    """Where a skill's demonstrations come from, and when it is retrained.
 
     Attributes:
         source: `"salat-paper:<experiment>"` (the paper's human data when present, else
-            the synthetic demonstrator of that experiment) or `"synthetic:<demonstrator>"`.
+            the synthetic demonstrator of that experiment), `"synthetic:<demonstrator>"`,
+            or `"teleop"` (no source: only demonstrations recorded live, e.g. a skill
+            defined at run time).
         n_demos: Demonstrations to train on; `None` means all the source has (paper) or
             `synthetic_queries` (synthetic).
         synthetic_queries: Demonstrations the synthetic demonstrator makes.
         seed: Seed of the synthetic demonstrator and of training.
+        retrain_every: Retrain after this many new accepted demonstrations in the demo
+            store (counted since the newest version was trained); `None`: only on request.
+        min_demos: A skill without a version is first trained once the store holds this
+            many accepted demonstrations of it (for `teleop` skills).
+        holdout_every: Stored demonstrations whose store id is a multiple of this are
+            held out of training and used to compare a retrained candidate with the
+            current version (5: about 20 %); 0 holds nothing out.
     """
 
     source: str
     n_demos: int | None = None
     synthetic_queries: int = 20
     seed: int = 0
+    retrain_every: int | None = None
+    min_demos: int = 8
+    holdout_every: int = 5
 
     def __post_init__(self) -> None:
         origin, _, name = self.source.partition(":")
-        if origin not in TRAINING_SOURCES or not name:
+        if origin not in TRAINING_SOURCES or (not name) != (origin == "teleop"):
             raise ConfigError(
                 f"training.source {self.source!r} must be '<origin>:<name>' with origin one "
-                f"of {choices(TRAINING_SOURCES)}"
+                f"of {choices(TRAINING_SOURCES)} (just 'teleop' for live demonstrations only)"
             )
-        for key, low in (("n_demos", 1), ("synthetic_queries", 1), ("seed", 0)):
+        for key, low in (
+            ("n_demos", 1),
+            ("synthetic_queries", 1),
+            ("seed", 0),
+            ("retrain_every", 1),
+            ("min_demos", 1),
+            ("holdout_every", 0),
+        ):
             value = getattr(self, key)
-            if value is None and key == "n_demos":
+            if value is None and key in ("n_demos", "retrain_every"):
                 continue
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise ConfigError(f"training.{key} must be an integer >= {low}, got {value!r}")
+        if self.holdout_every == 1:
+            raise ConfigError("training.holdout_every 1 would hold out every demonstration")
 
     @property
     def origin(self) -> str:
-        """`salat-paper` or `synthetic`."""
+        """`salat-paper`, `synthetic` or `teleop`."""
         return self.source.partition(":")[0]
 
     @property

@@ -9,6 +9,7 @@ so a caller can compare it with what the server reports.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -230,6 +231,9 @@ class SimOptions:
         operator: Operator name sent in `begin`.
         skills_dir: Folder of skill specs (default the shipped ones).
         timeout: Control query timeout [s].
+        demos_of: Replay the training demonstrations of this local skill instead of the
+            skill's own, their frames renamed in order to the skill's (whose frames come
+            from the server's `info` when the skill is not local, e.g. defined at run time).
     """
 
     skill: str
@@ -246,6 +250,7 @@ class SimOptions:
     operator: str = "teleop-sim"
     skills_dir: str | None = None
     timeout: float = 5.0
+    demos_of: str | None = None
 
     def __post_init__(self) -> None:
         if self.sessions < 1 or self.parallel < 1:
@@ -279,12 +284,23 @@ def simulate(
     duration = options.duration
     if demos is None or duration is None:
         specs = load_skills(options.skills_dir)
-        if options.skill not in specs:
-            raise ConfigError(f"unknown skill {options.skill!r}; local skills: {choices(specs)}")
-        spec = specs[options.skill]
-        duration = spec.duration if duration is None else duration
+        if options.skill in specs:
+            spec = specs[options.skill]
+            frames = [(f.name, f.layout) for f in spec.frames]
+            skill_duration = spec.duration
+        else:  # defined at run time: the server describes it
+            frames, skill_duration = _server_skill(options, specs)
+        duration = skill_duration if duration is None else duration
         if demos is None:
-            demos, _ = training_demos(spec)
+            source = options.demos_of or options.skill
+            if source not in specs:
+                raise ConfigError(
+                    f"skill {options.skill!r} has no local demonstrations; replay those of "
+                    f"a local skill with the same frame layouts (demos_of): {choices(specs)}"
+                )
+            demos, _ = training_demos(specs[source])
+            if source != options.skill:
+                demos = _renamed(demos, specs[source], frames)
     if not demos:
         raise ConfigError("no demonstrations to replay")
     run = uuid.uuid4().hex[:8]
@@ -330,6 +346,40 @@ def simulate(
         if isinstance(r, BaseException):
             raise r
     return results  # type: ignore[return-value]
+
+
+def _server_skill(options: SimOptions, local: Any) -> tuple[list[tuple[str, str]], float]:
+    """A skill's frames `(name, layout)` and duration [s] from the server's `info`."""
+    from .client import SkillClient
+
+    with SkillClient(
+        config=session_config(mode="client", connect=options.connect),
+        namespace=options.namespace,
+        timeout=options.timeout,
+    ) as client:
+        try:
+            info = client.info(options.skill)
+        except WireError as exc:
+            raise ConfigError(
+                f"skill {options.skill!r} is not local ({choices(local)}) and the server "
+                f"does not describe it: {exc.message}"
+            ) from None
+    return [(f["name"], f["layout"]) for f in info["frames"]], float(info["duration"])
+
+
+def _renamed(
+    demos: Sequence[Demonstration], source: Any, frames: Sequence[tuple[str, str]]
+) -> list[Demonstration]:
+    """Demonstrations of skill `source` with their frames renamed, in order, to `frames`."""
+    theirs = [(f.name, f.layout) for f in source.frames]
+    if [layout for _, layout in theirs] != [layout for _, layout in frames]:
+        raise ConfigError(
+            f"the frames of {source.name!r} ({theirs}) do not match the skill's ({list(frames)})"
+        )
+    names = {old: new for (old, _), (new, _) in zip(theirs, frames, strict=True)}
+    return [
+        dataclasses.replace(d, params={names[k]: v for k, v in d.params.items()}) for d in demos
+    ]
 
 
 @dataclass(frozen=True)

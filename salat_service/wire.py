@@ -73,6 +73,7 @@ class ErrorCode(str, Enum):
     NOT_TRAINED = "not_trained"
     UNREACHABLE = "unreachable"
     OVERLOADED = "overloaded"
+    CONFLICT = "conflict"
     INTERNAL = "internal"
     TIMEOUT = "timeout"
     NO_SERVER = "no_server"
@@ -279,6 +280,14 @@ class Keys:
     def define(self, skill: str = "*") -> str:
         """Run-time skill definitions."""
         return f"{self.namespace}/skills/{skill}/define"
+
+    def rollback(self, skill: str = "*") -> str:
+        """Requests to make a stored version of a skill current."""
+        return f"{self.namespace}/skills/{skill}/rollback"
+
+    def demos(self, skill: str = "*") -> str:
+        """Listing and deleting a skill's stored demonstrations (operations)."""
+        return f"{self.namespace}/skills/{skill}/demos"
 
     def events(self, skill: str = "*") -> str:
         """A skill's events (training progress, new versions)."""

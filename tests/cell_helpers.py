@@ -4,8 +4,8 @@ The deploy configs name container paths (`/etc/salat/...`, `tls/router:7447`); `
 rewrites exactly those into a temporary folder and a free loopback port, and fails if one
 of them is no longer in the file (so the tests always run the shipped configs).
 
-Run as a script, this module is the server-side stand-in for what `salat serve` does not
-host yet (teleop ingest and the train queryable), see `teleop_server`.
+Run as a script, this module is an observer in the server role that records every
+publication crossing the router (`observer`), so a test can tell what reached the servers.
 """
 
 from __future__ import annotations
@@ -115,51 +115,25 @@ class Cell:
 
 
 # ---------------------------------------------------------------------------- script
-def teleop_server(config: str, skills_dir: str, data_dir: str, seen_file: str) -> None:
-    """The server-side process of the teleop and train tests.
-
-    As the `server` role: a `TeleopService` on the skills of `skills_dir` storing into
-    `data_dir`, a queryable on `salat/skills/*/train` that answers `{"status": "received"}`,
-    and a subscriber on `salat/**`. Every train query and every publication it gets is
-    appended to `seen_file` (JSON lines), so a test can tell what crossed the router.
-    """
-    from salat_service.errors import ConfigError
-    from salat_service.skills import load_skills
-    from salat_service.store import DemoStore
-    from salat_service.teleop import TeleopService
-    from salat_service.wire import Keys, pack
-
-    specs = load_skills(skills_dir)
-    keys = Keys()
+def observer(config: str, seen_file: str) -> None:
+    """A server-role process that appends every publication on `salat/**` it receives to
+    `seen_file` (JSON lines `{"kind": "put", "key"}`) until SIGTERM."""
     lock = threading.Lock()
 
-    def spec(name: str):
-        if name not in specs:
-            raise ConfigError(f"unknown skill {name!r}")
-        return specs[name]
-
-    def record(kind: str, key: str) -> None:
+    def record(key: str) -> None:
         with lock, open(seen_file, "a") as f:
-            f.write(json.dumps({"kind": kind, "key": key}) + "\n")
-
-    def on_train(query: zenoh.Query) -> None:
-        record("train", str(query.key_expr))
-        with query:
-            query.reply(query.key_expr, pack({"status": "received"}))
+            f.write(json.dumps({"kind": "put", "key": key}) + "\n")
 
     stopped = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stopped.set())
     with (
-        DemoStore(data_dir) as store,
         zenoh.open(zenoh.Config.from_file(config)) as session,
-        TeleopService(session, spec, store, keys=keys),
-        session.declare_queryable(keys.train("*"), on_train),
-        session.declare_subscriber("salat/**", lambda s: record("put", str(s.key_expr))),
+        session.declare_subscriber("salat/**", lambda s: record(str(s.key_expr))),
     ):
         print("ready", flush=True)
         stopped.wait()
 
 
 if __name__ == "__main__":
-    teleop_server(*sys.argv[1:])
+    observer(*sys.argv[1:])

@@ -2,12 +2,11 @@
 
 Processes: `salat router` with deploy/router.json5; `salat serve` with deploy/server.json5
 (a client of the router, serving a small pre-trained TP-GMM skill named `docker` and an
-untrained `line`); and, because `salat serve` does not host teleop ingest or the train
-queryable yet, a second server-role process (`cell_helpers.teleop_server`) running
-`TeleopService` on a real SQLite store and recording every train query and publication
-that reaches it. Robots, stations and operators connect with their role's config;
-`salat health` and `salat controller` run as processes of their own. No container engine
-runs here, so this is the compose file's topology without the containers.
+untrained `line`, hosting teleop ingest on a real SQLite store and the train and rollback
+queryables); and a second server-role process (`cell_helpers.observer`) recording every
+publication that crosses the router. Robots, stations and operators connect with their
+role's config; `salat health` and `salat controller` run as processes of their own. No
+container engine runs here, so this is the compose file's topology without the containers.
 """
 
 from __future__ import annotations
@@ -31,7 +30,7 @@ from salat_service.library import SkillLibrary
 from salat_service.store import DemoStore
 from salat_service.teleop import Station
 from salat_service.teleop_sim import replay
-from salat_service.wire import ErrorCode, Keys, WireError, pack
+from salat_service.wire import ErrorCode, Keys, WireError, pack, unpack
 
 QUERY = {"start": [1.0, 1.0, 0.3], "goal": [12.0, 12.0, 3.5]}
 KEYS = Keys()
@@ -41,8 +40,7 @@ KEYS = Keys()
 class Deployment:
     cell: Cell
     server: subprocess.Popen
-    teleop: subprocess.Popen
-    teleop_data: Path
+    observer: subprocess.Popen
     seen_file: Path
     skills: Path
     data: Path
@@ -57,16 +55,22 @@ class Deployment:
         return [(e["kind"], e["key"]) for e in map(json.loads, lines)]
 
     def stored(self, skill: str) -> list[int]:
-        with DemoStore(self.teleop_data) as store:
+        with DemoStore(self.data) as store:
             return [d.demo_id for d in store.list(skill)]
+
+    def sessions(self) -> list[str]:
+        with DemoStore(self.data) as store:
+            return [s.session_id for s in store.sessions()]
 
 
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
     root = tmp_path_factory.mktemp("deploy")
-    skills, data, teleop_data = root / "skills", root / "data", root / "teleop-data"
-    # `docker` is in the policy's teleop list; `line` is not. Both are the quick line skill.
-    write_skill(skills, {**LINE, "name": "docker"})
+    skills, data = root / "skills", root / "data"
+    # `docker` is in the policy's teleop list; `line` is not. Both are the quick line skill;
+    # `docker` learns from live demonstrations only, with one component (one demo will do).
+    one = {"kind": "tpgmm", "settings": {"n_components": 1}}
+    write_skill(skills, {**LINE, "name": "docker", "model": one, "training": {"source": "teleop"}})
     write_skill(skills, LINE)
     SkillLibrary({"docker": line_spec(name="docker")}, data).train("docker", line_demos())
     cell = Cell(root)
@@ -79,22 +83,26 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
         text=True,
     )
     seen_file = root / "seen.jsonl"
-    helper = [str(cell.configs["server"]), str(skills), str(teleop_data), str(seen_file)]
-    teleop = subprocess.Popen(
-        [sys.executable, str(Path(__file__).with_name("cell_helpers.py")), *helper],
+    observer = subprocess.Popen(
+        [
+            sys.executable,
+            str(Path(__file__).with_name("cell_helpers.py")),
+            str(cell.configs["server"]),
+            str(seen_file),
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
     )
-    deployment = Deployment(cell, server, teleop, teleop_data, seen_file, skills, data)
+    deployment = Deployment(cell, server, observer, seen_file, skills, data)
     try:
-        assert teleop.stdout.readline().strip() == "ready", teleop.communicate()[0]
+        assert observer.stdout.readline().strip() == "ready", observer.communicate()[0]
         SkillClient.when_ready(
             wait=60.0, alive=lambda: server.poll() is None, config=cell.zconfig("robot")
         ).close()
         yield deployment
     finally:
-        outs = [stop(p) for p in (teleop, server)]
+        outs = [stop(p) for p in (observer, server)]
         out = cell.close()
         assert cell.router.returncode == 0, out
         assert server.returncode == 0, outs[1]
@@ -131,7 +139,11 @@ def test_robot_teleop_and_train_never_reach_the_server(cell: Deployment) -> None
             assert time.monotonic() < deadline
             time.sleep(0.05)
     seen = cell.seen()
-    assert not [e for e in seen if "robot-session" in e[1] or e[0] == "train"], seen
+    assert not [e for e in seen if "robot-session" in e[1]], seen
+    assert "robot-session" not in cell.sessions()
+    with cell.client("robot") as robot:
+        docker = next(s for s in robot.skills() if s["name"] == "docker")
+    assert "training" not in docker, docker  # the train request never queued a run
     assert cell.stored("docker") == before
 
 
@@ -143,7 +155,7 @@ def test_teleop_adds_a_demonstration(cell: Deployment) -> None:
         station.close()
     assert result.status == "accepted", result.error
     assert cell.stored("docker") == [*before, result.answer["demo_id"]]
-    with DemoStore(cell.teleop_data) as store:
+    with DemoStore(cell.data) as store:
         record = store.get(result.answer["demo_id"])
     assert record.demo.trajectory.shape == (LINE["n_steps"], 2)
 
@@ -159,17 +171,35 @@ def test_teleop_is_refused_for_a_skill_it_is_not_allowed(cell: Deployment) -> No
     assert not [e for e in cell.seen() if "line-session" in e[1]]
 
 
-def test_ops_reaches_train_and_cannot_add_demonstrations(cell: Deployment) -> None:
+def test_ops_reaches_train_and_rollback_and_cannot_add_demonstrations(cell: Deployment) -> None:
     before = cell.stored("docker")
+    events: list[dict] = []
     with cell.client("ops") as ops:
+        sub = ops.session.declare_subscriber(
+            KEYS.events("docker"), lambda s: events.append(unpack(s.payload.to_bytes()))
+        )
+        time.sleep(0.3)  # the subscription reaches the server through the router
         answer = ops.request(KEYS.train("docker"), pack({}))
+        deadline = time.monotonic() + 60
+        while not [e for e in events if e["event"] == "version"]:
+            assert time.monotonic() < deadline, events
+            time.sleep(0.05)
+        rolled = ops.request(KEYS.rollback("docker"), pack({"version": 1}))
+        sub.undeclare()
         station = Station(ops.session, "docker", "ops-session", timeout=1.0)
         with pytest.raises(WireError):
             replay(station, line_demos(1)[0], rate=100, duration=0.3, realtime=False)
         station.close()
-    assert answer == {"status": "received"}
-    assert ("train", KEYS.train("docker")) in cell.seen()
+    assert answer["status"] == "queued"
+    assert [e["version"] for e in events if e["event"] == "version"] == [2, 1]  # trained, back
+    assert rolled["version"] == 1 and [h["version"] for h in rolled["history"]] == [1, 2]
+    with cell.client("robot") as robot:
+        assert robot.generate("docker", QUERY).version == 1
+        with pytest.raises(WireError) as refused:
+            robot.request(KEYS.rollback("docker"), pack({"version": 2}))
+    assert refused.value.code == ErrorCode.NO_SERVER
     assert cell.stored("docker") == before
+    assert "ops-session" not in cell.sessions()
 
 
 def salat(*args: str) -> subprocess.CompletedProcess:

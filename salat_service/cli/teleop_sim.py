@@ -46,6 +46,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the fault draws (0)")
     p.add_argument("--operator", default="teleop-sim", help="operator name sent in begin")
     p.add_argument("--skills-dir", help="folder of <name>/skill.toml (default: shipped skills/)")
+    p.add_argument(
+        "--demos-of",
+        metavar="SKILL",
+        help="replay this local skill's demonstrations, frames renamed in order to the skill's "
+        "(taken from the server for a skill defined at run time)",
+    )
     p.set_defaults(func=_run)
 
 
@@ -90,6 +96,7 @@ def _run(args: argparse.Namespace) -> int:
         keep=not args.discard,
         operator=args.operator,
         skills_dir=args.skills_dir,
+        demos_of=args.demos_of,
     )
     results = simulate(options)
     for r in results:
