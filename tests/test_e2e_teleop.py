@@ -84,3 +84,12 @@ def test_ten_new_demonstrations_retrain_the_served_skill_without_a_failed_query(
     assert new["n_store"] == 8 and new["evaluation"]["held_out"] == 2
     assert new["evaluation"]["reason"].startswith("no worse than version 1")
     assert "training queued (10 new demonstrations (retrain_every 10))" in out
+
+
+def test_bench_retrain_measures_both_windows_without_errors() -> None:
+    from salat_service.cli.bench_retrain import run_retrain_bench
+
+    figures = run_retrain_bench(kind="tpgmm", seconds=0.5)
+    assert figures.errors == {} and figures.training_state != "failed"
+    assert figures.idle_n > 0 and figures.training_n > 0
+    assert 0 < figures.idle_ms[0] <= figures.idle_ms[1]
