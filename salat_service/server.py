@@ -133,6 +133,8 @@ class SkillServer:
         self._stopped = threading.Event()
         self._pending = 0  # queries admitted and not yet answered
         self._pending_lock = threading.Lock()
+        # Held by every event put and by the session's close: no put races the close.
+        self._publish_lock = threading.Lock()
 
     @property
     def server_id(self) -> str:
@@ -211,9 +213,10 @@ class SkillServer:
                 break
             if job is not _STOP:
                 self._refuse(job.query, WireError(ErrorCode.OVERLOADED, "server shutting down"))
-        if self._session is not None:
-            self._session.close()
-            self._session = None
+        with self._publish_lock:
+            if self._session is not None:
+                self._session.close()
+                self._session = None
 
     # ------------------------------------------------------------------ callback thread
     def _enqueuer(self, kind: str) -> Any:
@@ -240,11 +243,12 @@ class SkillServer:
 
     def _publish_event(self, skill: str, event: dict[str, Any]) -> None:
         """Put a library event on `<namespace>/events/<skill>` (from the emitting thread)."""
-        session = self._session
-        if session is not None and not self._stopped.is_set():
-            session.put(
-                self.keys.events(skill), pack({"skill": skill, **event}), encoding=_ENCODING
-            )
+        with self._publish_lock:
+            session = self._session
+            if session is not None and not self._stopped.is_set():
+                session.put(
+                    self.keys.events(skill), pack({"skill": skill, **event}), encoding=_ENCODING
+                )
 
     def _admit(self) -> bool:
         """Count a query in if fewer than `queue_size` are waiting or being answered."""
@@ -418,27 +422,32 @@ def serve(options: ServeOptions, stop: threading.Event) -> None:
     with DemoStore(library.data_dir) as store:
         retrainer = Retrainer(library, store, progress=options.progress)
         handlers = Operations(library, retrainer, store, keys).handlers()
-        with SkillServer(service, zconf, options.server, handlers=handlers) as server:
-            teleop = TeleopService(
-                server.session, library.spec, store, keys=keys, on_outcome=retrainer.on_outcome
-            )
-            lost = teleop.start()
-            if lost:
-                log.warning("%d teleop sessions cut off by the last stop: lost", len(lost))
-            where = f"listen {zconf.get_json('listen/endpoints')}, connect {list(options.connect)}"
-            log.info(
-                "server %s: %d skills (%s) on %s, data in %s",
-                server.server_id,
-                len(library.names),
-                ", ".join(library.names),
-                where,
-                library.data_dir,
-            )
-            retrainer.start(train_untrained=options.train)
-            try:
-                stop.wait()
-            finally:
-                log.info("server %s: stopping", server.server_id)
-                library.close()  # a training process is terminated now
-                retrainer.close()
-                teleop.close()
+        # Queued before the first query can arrive: untrained skills answer `queued`.
+        retrainer.start(train_untrained=options.train)
+        try:
+            with SkillServer(service, zconf, options.server, handlers=handlers) as server:
+                teleop = TeleopService(
+                    server.session, library.spec, store, keys=keys, on_outcome=retrainer.on_outcome
+                )
+                try:
+                    lost = teleop.start()
+                    if lost:
+                        log.warning("%d teleop sessions cut off by the last stop: lost", len(lost))
+                    log.info(
+                        "server %s: %d skills (%s) on %s, data in %s",
+                        server.server_id,
+                        len(library.names),
+                        ", ".join(library.names),
+                        f"listen {zconf.get_json('listen/endpoints')}, "
+                        f"connect {list(options.connect)}",
+                        library.data_dir,
+                    )
+                    stop.wait()
+                    log.info("server %s: stopping", server.server_id)
+                finally:
+                    library.close()  # a training process is terminated now
+                    retrainer.close(timeout=3.0)  # its last events go out before the close
+                    teleop.close()
+        finally:  # also when the server could not start
+            library.close()
+            retrainer.close()

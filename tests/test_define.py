@@ -34,6 +34,7 @@ DEFINE = [
     "--dim", "3", "--model", "tpgmm", "--setting", "n_components=3", "--n-steps", "40",
     "--duration", "2", "--placement", "origin=0,0,0", "--placement", "scale=1",
     "--placement", "tool=down", "--min-demos", "8", "--retrain-every", "8",
+    "--check", "profile:profile_transfer",
 ]  # fmt: skip
 QUERY = dict(zip(("source", "goal"), np.split(train_queries()[2], 2), strict=True))
 
@@ -141,6 +142,7 @@ def test_recorded_through_the_simulator_it_trains_by_policy_and_drives_a_panda(
     history = client.info(SKILL)["history"]
     assert [(h["version"], h["current"]) for h in history] == [(1, True)]
     assert history[0]["n_store"] == 7 and history[0]["evaluation"]["held_out"] == 1
+    assert 0.0 <= history[0]["evaluation"]["candidate"]["success"] <= 1.0  # the profile check
 
 
 def test_a_worse_candidate_is_kept_aside_and_rollback_works_over_zenoh(
