@@ -9,7 +9,9 @@ frames from the server's `info`. The model is TP-GMM (the kind is not the point)
 from __future__ import annotations
 
 import queue
+import signal
 import subprocess
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +27,8 @@ from salat_service.cli.train import train_remote
 from salat_service.client import SkillClient
 from salat_service.demos import Demonstration
 from salat_service.store import DemoStore
-from salat_service.teleop_sim import SimOptions, simulate
+from salat_service.teleop import Station
+from salat_service.teleop_sim import SimOptions, simulate, stream_of
 from salat_service.wire import ErrorCode, WireError, pack, unpack
 
 SKILL = "slide"
@@ -196,16 +199,34 @@ def test_demos_are_listed_and_deleted_over_zenoh(served: Served) -> None:
     assert missing.value.code is ErrorCode.BAD_REQUEST and str(last) in missing.value.message
 
 
-def test_the_definition_and_its_versions_survive_a_restart(served: Served) -> None:
-    stop(served.proc)
+def test_definition_versions_and_demos_survive_a_sigkill_and_the_cut_session_is_lost(
+    served: Served, client: SkillClient
+) -> None:
+    stored = [d["demo_id"] for d in client.request(client.keys.demos(SKILL), pack({}))["demos"]]
+    station = Station(client.session, SKILL, "cut-off", timeout=5.0)
+    demo = synthesize_profile(train_queries()[:1], seed=5)[0]
+    station.begin(demo.params, rate=100.0)
+    times, poses = stream_of(demo, 100.0, 1.0)
+    for i in range(50):
+        station.send(i, times[i], poses[i])
+    time.sleep(0.2)  # the samples reach the server
+    served.proc.send_signal(signal.SIGKILL)
+    served.proc.wait(timeout=10)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = start_server(served.skills, served.data, endpoint, "--no-train")
     try:
-        with connect(endpoint, proc) as client:
-            info = client.info(SKILL)
-            reply = client.generate(SKILL, QUERY)
+        with connect(endpoint, proc) as again:
+            info = again.info(SKILL)
+            reply = again.generate(SKILL, QUERY)
+            demos = again.request(again.keys.demos(SKILL), pack({"op": "ls"}))["demos"]
+            with Station(again.session, SKILL, "cut-off", timeout=5.0) as late:
+                cut = late.end(True)
     finally:
+        station.close()
         out = stop(proc)
     assert info["state"] == "ready" and info["versions"] == [1, 2]
     assert reply.version == 1
+    assert [d["demo_id"] for d in demos] == stored
+    assert cut["status"] == "lost" and "server stopped" in cut["message"]
+    assert "1 teleop sessions cut off by the last stop: lost" in out
     assert proc.returncode == 0, out
