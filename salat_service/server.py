@@ -5,7 +5,8 @@ Queryables (under the namespace, default `salat`):
 - `salat/skills`: the list of skills with state and version;
 - `salat/skills/*/info`: one skill's description, frames, state and versions;
 - `salat/skills/*/generate`: a `GenerateRequest` in, a `GenerateReply` out;
-- any extra queryables given as `handlers`.
+- any extra queryables given as `handlers` (`serve` gives the operations ones: define,
+  train, rollback, demos; see `operations.py`).
 
 It publishes the library's events (training progress, new current versions) on
 `salat/events/<skill>`.

@@ -1,4 +1,4 @@
-"""`salat serve`: the skill server, trained on first start, answering over Zenoh."""
+"""`salat serve`: the skill server over Zenoh, with teleop ingest and retraining."""
 
 from __future__ import annotations
 
@@ -23,7 +23,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=(
             f"Start a Zenoh peer (default: listening on {DEFAULT_ENDPOINT}, multicast "
             "scouting off), train any skill without a model in the background (those answer "
-            "not_trained with progress meanwhile) and answer skill queries until SIGINT/SIGTERM."
+            "not_trained with progress meanwhile) and answer skill queries until SIGINT/SIGTERM. "
+            "The same process takes teleop streams into <data-dir>/demos.sqlite, retrains "
+            "skills by their [training] policy or on request (in a spawned, lower-priority "
+            "process; a candidate is swapped in only if no worse on held-out demonstrations) "
+            "and answers define, train, rollback and demos requests."
         ),
     )
     p.add_argument("--data-dir", help="data folder (default $SALAT_HOME or ./.salat)")
@@ -46,7 +50,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--queue-size", type=int, default=64, help="waiting queries before overloaded (64)"
     )
-    p.add_argument("--no-train", action="store_true", help="do not train skills that have no model")
+    p.add_argument(
+        "--no-train",
+        action="store_true",
+        help="do not train skills that have no model at start (retraining by policy and on "
+        "request still runs)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no training progress bar")
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     p.set_defaults(func=_run)
