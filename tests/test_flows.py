@@ -9,25 +9,42 @@ from torch import nn
 from salat_service.errors import ConfigError
 from salat_service.models.flows import GroupedBiGRU, RecurrentRealNVP
 
-CASES = [(dim, blocks) for dim in (2, 3) for blocks in (1, 2, 3)]
+# (D, coupling blocks, per-step standardisation over this T or None, log-scale bound)
+CASES = [
+    (dim, blocks, n_steps, bound)
+    for dim in (2, 3)
+    for blocks in (1, 2, 3)
+    for n_steps, bound in ((None, None), (4, 1.5))
+]
 
 
-def _random_flow(dim: int, blocks: int, n_frames: int = 2, seed: int = 0) -> RecurrentRealNVP:
+def _random_flow(
+    dim: int,
+    blocks: int,
+    n_steps: int | None = None,
+    bound: float | None = None,
+    n_frames: int = 2,
+    seed: int = 0,
+) -> RecurrentRealNVP:
     """A float64 flow with every weight random (not the near-identity initialisation)."""
     torch.manual_seed(seed)
-    flow = RecurrentRealNVP(n_frames, dim, hidden=5, n_blocks=blocks).double()
+    flow = RecurrentRealNVP(
+        n_frames, dim, hidden=5, n_blocks=blocks, n_steps=n_steps, scale_bound=bound
+    ).double()
     with torch.no_grad():
         for p in flow.parameters():
             p.copy_(0.5 * torch.randn_like(p))
-        flow.shift.copy_(torch.randn(n_frames, dim))
-        flow.scale.copy_(torch.rand(n_frames, dim) + 0.5)
+        flow.shift.copy_(torch.randn_like(flow.shift))
+        flow.scale.copy_(torch.rand_like(flow.scale) + 0.5)
     return flow
 
 
-@pytest.mark.parametrize(("dim", "blocks"), CASES)
-def test_inverse_undoes_forward(dim: int, blocks: int) -> None:
-    flow = _random_flow(dim, blocks)
-    y = 3.0 * torch.randn(6, 2, 11, dim, dtype=torch.float64)
+@pytest.mark.parametrize(("dim", "blocks", "n_steps", "bound"), CASES)
+def test_inverse_undoes_forward(
+    dim: int, blocks: int, n_steps: int | None, bound: float | None
+) -> None:
+    flow = _random_flow(dim, blocks, n_steps, bound)
+    y = 3.0 * torch.randn(6, 2, n_steps or 11, dim, dtype=torch.float64)
     with torch.no_grad():
         z, _ = flow(y)
         back = flow.inverse(z)
@@ -36,9 +53,11 @@ def test_inverse_undoes_forward(dim: int, blocks: int) -> None:
     torch.testing.assert_close(flow(flow.inverse(y))[0], y, atol=1e-10, rtol=0.0)
 
 
-@pytest.mark.parametrize(("dim", "blocks"), CASES)
-def test_log_det_matches_autograd_jacobian(dim: int, blocks: int) -> None:
-    flow = _random_flow(dim, blocks, n_frames=2)
+@pytest.mark.parametrize(("dim", "blocks", "n_steps", "bound"), CASES)
+def test_log_det_matches_autograd_jacobian(
+    dim: int, blocks: int, n_steps: int | None, bound: float | None
+) -> None:
+    flow = _random_flow(dim, blocks, n_steps, bound)
     n_steps = 4
     y = torch.randn(1, 2, n_steps, dim, dtype=torch.float64)
     _, logdet = flow(y)
@@ -53,11 +72,14 @@ def test_log_det_matches_autograd_jacobian(dim: int, blocks: int) -> None:
         assert torch.count_nonzero(jac[k, :, 1 - k, :]) == 0
 
 
-@pytest.mark.parametrize(("dim", "blocks"), CASES)
-def test_gradients_reach_every_parameter(dim: int, blocks: int) -> None:
+@pytest.mark.parametrize(("dim", "blocks", "n_steps", "bound"), CASES)
+def test_gradients_reach_every_parameter(
+    dim: int, blocks: int, n_steps: int | None, bound: float | None
+) -> None:
     torch.manual_seed(1)
-    flow = RecurrentRealNVP(3, dim, hidden=4, n_blocks=blocks)  # the training initialisation
-    z, logdet = flow(torch.randn(5, 3, 7, dim))
+    # The training initialisation, not random weights.
+    flow = RecurrentRealNVP(3, dim, 4, blocks, n_steps=n_steps, scale_bound=bound)
+    z, logdet = flow(torch.randn(5, 3, n_steps or 7, dim))
     (z.pow(2).sum() - logdet.sum()).backward()
     for name, p in flow.named_parameters():
         assert p.grad is not None, name
@@ -93,14 +115,18 @@ def test_scale_and_shift_see_the_whole_sequence() -> None:
         assert not torch.allclose(flow(y)[0][0, :, 0], flow(later)[0][0, :, 0])
 
 
-def test_standardisation_gives_unit_spread() -> None:
-    flow = RecurrentRealNVP(2, 2)
-    y = torch.randn(20, 2, 15, 2) * torch.tensor([3.0, 0.2]) + torch.tensor([10.0, -4.0])
+@pytest.mark.parametrize("n_steps", [None, 15])
+def test_standardisation_gives_unit_spread(n_steps: int | None) -> None:
+    flow = RecurrentRealNVP(2, 2, n_steps=n_steps)
+    ramp = torch.linspace(0.1, 2.0, 15)[:, None]  # a spread that grows over time
+    y = torch.randn(20, 2, 15, 2) * torch.tensor([3.0, 0.2]) * ramp + torch.tensor([10.0, -4.0])
     with torch.no_grad():
         flow.set_standardisation(y)
-        h = (y - flow.shift[:, None]) / flow.scale[:, None]
-    torch.testing.assert_close(h.mean(dim=(0, 2)), torch.zeros(2, 2), atol=1e-5, rtol=0)
-    torch.testing.assert_close(h.std(dim=(0, 2)), torch.ones(2, 2), atol=1e-5, rtol=0)
+        h = (y - flow.shift) / flow.scale
+    dims = (0, 2) if n_steps is None else (0,)
+    mean, std = h.mean(dim=dims), h.std(dim=dims)
+    torch.testing.assert_close(mean, torch.zeros_like(mean), atol=1e-4, rtol=0)
+    torch.testing.assert_close(std, torch.ones_like(std), atol=1e-5, rtol=0)
 
 
 def test_one_dimensional_points_are_refused() -> None:

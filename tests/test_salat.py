@@ -199,6 +199,9 @@ def test_query_with_wrong_number_of_frames(salat: SALaT, synthetic_task: Synthet
     [
         ("attention_input", "pixels", "geometry, means, means"),
         ("sample_source", "magic", "empirical, prior"),
+        ("flow_standardise", "none", "global, per_step"),
+        ("flow_scale_bound", -1.0, "non-negative"),
+        ("reproduction_weight", 0.0, "positive number"),
         ("dtype", "float16", "float32, float64"),
         ("flow_blocks", 0, "positive integer"),
         ("flow_lr", -1.0, "positive number"),

@@ -47,6 +47,7 @@ __all__ = ["SALaT", "SALaTConfig", "SALiT", "SALiTConfig"]
 ATTENTION_INPUTS = ("means", "geometry", "means+geometry")
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 SAMPLE_SOURCES = ("empirical", "prior")
+STANDARDISATIONS = ("global", "per_step")
 _DIMS = (2, 3)
 
 
@@ -68,6 +69,9 @@ class SALiTConfig:
         attention_hidden: GRU units per direction of the attention network.
         attention_epochs: Most full-batch epochs of attention training.
         attention_lr: Initial Adam learning rate of the attention (cosine decay to 1 %).
+        reproduction_weight: Weight of the variance-weighted reproduction cost, which is
+            unit-free (the demonstrations' spread divides it), so this weight means the
+            same for a skill in metres or in centimetres.
         entropy_weight: Weight of the per-step attention entropy cost.
         diversity_weight: Weight of `log K − H(time-averaged attention)`.
         smoothness_weight: Weight of the attention smoothness cost.
@@ -86,10 +90,11 @@ class SALiTConfig:
     attention_hidden: int = 16
     attention_epochs: int = 1500
     attention_lr: float = 1e-2
+    reproduction_weight: float = 10.0
     entropy_weight: float = 1.0
     diversity_weight: float = 10.0
-    smoothness_weight: float = 10.0
-    sharpen: float = 1.0
+    smoothness_weight: float = 1.0
+    sharpen: float = 4.0
     patience: int = 100
     tol: float = 1e-4
     dtype: str = "float32"
@@ -108,7 +113,7 @@ class SALiTConfig:
                 isinstance(value, int) and value >= 1,
                 f"{name} must be a positive integer, got {value!r}",
             )
-        for name in ("attention_lr", "sharpen"):
+        for name in ("attention_lr", "reproduction_weight", "sharpen"):
             value = getattr(self, name)
             _require(
                 isinstance(value, int | float) and math.isfinite(value) and value > 0,
@@ -135,6 +140,11 @@ class SALaTConfig(SALiTConfig):
         flow_hidden: GRU units per direction of each s/t network.
         flow_epochs: Most full-batch epochs of flow training.
         flow_lr: Initial Adam learning rate of the flows (cosine decay to 1 %).
+        flow_standardise: The fixed affine map in front of each flow: `"per_step"`
+            (each time step and coordinate to zero mean and unit spread over the
+            demonstrations) or `"global"` (each coordinate over all steps).
+        flow_scale_bound: Squash each coupling log-scale into `(−b, b)` with
+            `b · tanh(s / b)`; 0 leaves it free.
         prior_length_scale: SE kernel length scale of the latent prior [time steps].
         prior_sigma_f: SE kernel amplitude.
         prior_noise: Variance added to the kernel's diagonal.
@@ -146,8 +156,10 @@ class SALaTConfig(SALiTConfig):
 
     flow_blocks: int = 1
     flow_hidden: int = 20
-    flow_epochs: int = 1000
+    flow_epochs: int = 3000
     flow_lr: float = 1e-2
+    flow_standardise: str = "per_step"
+    flow_scale_bound: float = 2.0
     prior_length_scale: float = 2.0
     prior_sigma_f: float = 1.0
     prior_noise: float = 0.1
@@ -168,6 +180,17 @@ class SALaTConfig(SALiTConfig):
                 isinstance(value, int | float) and math.isfinite(value) and value > 0,
                 f"{name} must be a positive number, got {value!r}",
             )
+        _require(
+            self.flow_standardise in STANDARDISATIONS,
+            f"unknown flow_standardise {self.flow_standardise!r}; "
+            f"valid: {choices(STANDARDISATIONS)}",
+        )
+        _require(
+            isinstance(self.flow_scale_bound, int | float)
+            and math.isfinite(self.flow_scale_bound)
+            and self.flow_scale_bound >= 0,
+            f"flow_scale_bound must be a non-negative number, got {self.flow_scale_bound!r}",
+        )
         _require(
             self.sample_source in SAMPLE_SOURCES,
             f"unknown sample_source {self.sample_source!r}; valid: {choices(SAMPLE_SOURCES)}",
@@ -232,6 +255,21 @@ def _train(
     return value
 
 
+def _reproduction_weights(trajectories: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """Variance weights `(T,)` made unit-free: mean 1, over the demonstrations' spread².
+
+    Divided so, the reproduction cost reads the same for a skill in metres or in
+    centimetres, and the weights of the other attention costs keep their meaning.
+
+    Args:
+        trajectories: `(N, T, D)` demonstrations [unit].
+        local: `(N, K, T, D)` the same in every frame [unit].
+    """
+    w = variance_weights(local)
+    spread = trajectories.var(axis=1).sum(axis=-1).mean()
+    return w / (max(w.mean(), 1e-12) * max(spread, 1e-12))
+
+
 def _standardised(x: np.ndarray) -> np.ndarray:
     """Columns of `(T, F)` shifted and scaled to zero mean and unit spread over time."""
     return (x - x.mean(axis=0)) / np.maximum(x.std(axis=0), 1e-6)
@@ -290,12 +328,12 @@ class SALiT(SkillModel):
             ).to(self._dtype)
             feats = self._torch(self._features(per_frame, b))
             frames_t, target = self._torch(per_frame), self._torch(trajectories)
-            weights = self._torch(variance_weights(local))
+            weights = self._torch(_reproduction_weights(trajectories, local))
 
             def loss() -> torch.Tensor:
                 c = attention_costs(self.attention_(feats), frames_t, target, weights)
                 return (
-                    c["reproduction"]
+                    cfg.reproduction_weight * c["reproduction"]
                     + cfg.entropy_weight * c["entropy"]
                     + cfg.diversity_weight * c["diversity"]
                     + cfg.smoothness_weight * c["smoothness"]
@@ -425,9 +463,14 @@ class SALaT(SALiT):
 
     def _new_flow(self) -> RecurrentRealNVP:
         cfg = self.config
-        return RecurrentRealNVP(self.n_frames_, self.dim_, cfg.flow_hidden, cfg.flow_blocks).to(
-            self._dtype
-        )
+        return RecurrentRealNVP(
+            self.n_frames_,
+            self.dim_,
+            cfg.flow_hidden,
+            cfg.flow_blocks,
+            n_steps=self.n_steps_ if cfg.flow_standardise == "per_step" else None,
+            scale_bound=cfg.flow_scale_bound or None,
+        ).to(self._dtype)
 
     def _prior(self) -> GPPrior:
         """The latent prior, in float64 (`.to` a training dtype where needed)."""
