@@ -21,8 +21,8 @@ from salat_service.models import MODEL_KINDS, SkillModel, load_model, make_model
 FAST_SETTINGS: dict[str, dict] = {
     "tpgmm": {},
     "alpha_tpgmm": {},
-    "salit": {},
-    "salat": {},
+    "salit": {"attention_epochs": 200, "attention_hidden": 8},
+    "salat": {"flow_epochs": 80, "attention_epochs": 200, "flow_hidden": 8, "attention_hidden": 8},
 }
 # Mean distance allowed between a training demonstration and the model's generation for
 # its own query [unit]; the scene spans about 15 units and the demos about 0.15 of wobble.
