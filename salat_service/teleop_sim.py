@@ -408,27 +408,23 @@ class IngestFigures:
 
 
 def _teleop_server(data_dir: str, endpoint: str, conn: Any) -> None:
-    """A teleop-only server process for `measure_ingest` (answers `cpu` on its pipe)."""
-    from .skills import load_skills
-    from .store import DemoStore
-    from .teleop import TeleopService
+    """`salat serve` (no training) in a process for `measure_ingest`; answers `cpu` on its pipe."""
+    from .client import SkillClient
+    from .server import ServeOptions, serve
 
-    specs = load_skills()
-
-    def spec(name: str) -> Any:
-        if name not in specs:
-            raise ConfigError(f"unknown skill {name!r}; skills: {choices(specs)}")
-        return specs[name]
-
-    with (
-        DemoStore(data_dir) as store,
-        zenoh.open(session_config(listen=[endpoint])) as session,
-        TeleopService(session, spec, store),
-    ):
+    stop = threading.Event()
+    options = ServeOptions(data_dir=data_dir, listen=(endpoint,), train=False, progress=False)
+    server = threading.Thread(target=serve, args=(options, stop), name="serve")
+    server.start()
+    try:
+        SkillClient.when_ready(wait=60, alive=server.is_alive, connect=[endpoint]).close()
         conn.send("ready")
         while (command := conn.recv()) != "stop":
             if command == "cpu":
                 conn.send(time.process_time())
+    finally:
+        stop.set()
+        server.join(10)
 
 
 def measure_ingest(
@@ -440,7 +436,7 @@ def measure_ingest(
     skill: str = "docker",
     port: int = 7461,
 ) -> IngestFigures:
-    """Measure one teleop server process: CPU at real-time rates, then its burst intake.
+    """Measure one `salat serve` process: teleop CPU at real-time rates, then its burst intake.
 
     Phase 1: `stations` stations stream `duration` seconds at `rate` each, in real time;
     the server's CPU time over the phase's wall time is its cost. Phase 2: the same
