@@ -23,7 +23,6 @@ from test_server import connect, start_server, stop
 
 from salat_service.bench.profile import synthesize_profile, train_queries
 from salat_service.cli import main
-from salat_service.cli.train import train_remote
 from salat_service.client import SkillClient
 from salat_service.demos import Demonstration
 from salat_service.store import DemoStore
@@ -161,13 +160,16 @@ def test_a_worse_candidate_is_kept_aside_and_rollback_works_over_zenoh(
         demos=demos,
     )
     assert [r.answer["demo_id"] for r in results] == list(range(next_id, next_id + 4))
-    outcome = train_remote(client, SKILL, wait=60)["outcome"]
-    assert outcome["event"] == "rejected" and outcome["version"] == 2
-    assert "held-out" in outcome["reason"]
+    capsys.readouterr()
+    assert served.cli("train", SKILL, "--wait", "--wait-timeout", "60") == 0
+    said = capsys.readouterr().out.splitlines()
+    assert said[-2:-1] == [f"{SKILL}: queued (position 0)"]
     assert client.generate(SKILL, QUERY).version == 1  # still the current one
     history = {h["version"]: h for h in client.info(SKILL)["history"]}
     assert history[1]["current"] and not history[2]["current"]
-    assert history[2]["rejected"] == outcome["reason"]
+    assert said[-1] == f"{SKILL}: version 2 kept aside: {history[2]['rejected']}"
+    assert "held-out" in history[2]["rejected"]
+    assert history[2]["rejected"] == history[2]["evaluation"]["reason"]
     evaluation = history[2]["evaluation"]
     assert evaluation["candidate"]["error"] > evaluation["current"]["error"]
     assert evaluation["held_out"] == 2
@@ -177,6 +179,12 @@ def test_a_worse_candidate_is_kept_aside_and_rollback_works_over_zenoh(
     assert client.generate(SKILL, QUERY).version == 2
     assert served.cli("rollback", SKILL, "1") == 0
     assert client.generate(SKILL, QUERY).version == 1
+    capsys.readouterr()
+    assert served.cli("skills", "ls") == 0
+    listing = capsys.readouterr().out.splitlines()
+    assert listing[0].split() == ["line", "not_trained", "tpgmm"]
+    assert listing[1].split()[:5] == [SKILL, "ready", "tpgmm", "v1*,", "v2"]
+    assert "v2 (kept aside: held-out" in listing[1]
     assert served.cli("rollback", SKILL, "9") == 2
     assert "has no version 9; versions: 1, 2" in capsys.readouterr().err
 
