@@ -260,6 +260,11 @@ class Retrainer:
         """`TeleopService.on_outcome` hook: queue the skill if an accepted demo makes it due."""
         if demo_id is None:
             return
+        with self._wake:
+            # A run queued or under way already: demonstrations arriving meanwhile count
+            # toward the next one (from the new version's `last_demo_id`).
+            if outcome.skill == self._active or outcome.skill in self._pending:
+                return
         try:
             reason = self.due(outcome.skill)
         except Exception:  # a skill removed meanwhile, a store error: not the ingest's problem

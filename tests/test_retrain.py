@@ -7,7 +7,9 @@ covered end to end by test_define.py and test_e2e_teleop.py.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -171,3 +173,23 @@ def test_the_command_line_definition_is_a_valid_spec() -> None:
     assert parsed.training.origin == "teleop" and parsed.training.min_demos == 8
     with pytest.raises(ConfigError, match="--frame 'start' must be KEY=VALUE"):
         define_spec("wipe", ["start"], 3)
+
+
+def test_accepted_demos_queue_one_run_and_the_thread_trains_it(rig) -> None:
+    library, store, retrainer, _ = rig
+    ids = add(store, line_demos(4))
+    retrainer.on_outcome(SimpleNamespace(skill="wave"), ids[-1])  # due: 4 >= min_demos
+    assert library.status("wave").state == "queued"
+    retrainer.on_outcome(SimpleNamespace(skill="wave"), None)  # not accepted: ignored
+    more = add(store, line_demos(1, seed=5))
+    retrainer.on_outcome(SimpleNamespace(skill="wave"), more[0])  # queued already: no second
+    retrainer.start(train_untrained=False)
+    try:
+        deadline = time.monotonic() + 30
+        while library.status("wave").state != "idle" or "wave" in library.untrained():
+            assert time.monotonic() < deadline, library.status("wave")
+            time.sleep(0.02)
+    finally:
+        retrainer.close()
+    assert library.versions("wave") == [1]
+    assert library.current("wave").meta["n_store"] == 4  # ids 1-4; 5 is held out
