@@ -256,8 +256,10 @@ def train_spawned(
 ) -> SkillModel:
     """`train_skill` in a spawned child process (never forked: the parent may hold Zenoh).
 
-    The child runs at `niceness` more than the parent, sends its progress events back and
-    saves the model to a temporary file, which the parent loads.
+    The child runs at `niceness` more than the parent (and, on Linux, when `niceness` is
+    positive, in the `SCHED_IDLE` class: only on CPU time nothing else wants), from before
+    its imports; it sends its progress events back and saves the model to a temporary
+    file, which the parent loads.
 
     Args:
         spec: The skill.
@@ -280,11 +282,14 @@ def train_spawned(
         path = Path(tmp) / "model.safetensors"
         child = ctx.Process(
             target=_train_child,
-            args=(spec, list(demos), str(path), events, niceness),
+            args=(spec, list(demos), str(path), events),
             name=f"salat-train-{spec.name}",
             daemon=True,
         )
         child.start()
+        # Lowered from here, before the child's interpreter starts importing (torch takes
+        # a second of CPU that queries must not wait behind).
+        _lower_priority(child.pid, niceness)
         try:
             while True:
                 if cancel is not None and cancel.is_set():
@@ -315,14 +320,28 @@ def train_spawned(
                 child.join(timeout=2)
 
 
-def _train_child(
-    spec: SkillSpec, demos: list[Demonstration], path: str, events: Any, niceness: int
-) -> None:
-    """Body of the `train_spawned` child process."""
+def _lower_priority(pid: int | None, niceness: int) -> None:
+    """Add `niceness` to a process's nice value; on Linux also put it in `SCHED_IDLE`.
+
+    `SCHED_IDLE` runs it only on CPU time nothing else wants, so a serving parent's
+    queries never wait behind training (nice alone still gives it a share of a core).
+    Where either is not allowed, the process keeps what it has.
+    """
+    if pid is None or niceness <= 0:
+        return
     try:
-        os.nice(niceness)
-    except OSError:  # not allowed here: train at the parent's priority
+        os.setpriority(os.PRIO_PROCESS, pid, os.getpriority(os.PRIO_PROCESS, pid) + niceness)
+    except OSError:
         pass
+    if hasattr(os, "SCHED_IDLE"):
+        try:
+            os.sched_setscheduler(pid, os.SCHED_IDLE, os.sched_param(0))
+        except OSError:
+            pass
+
+
+def _train_child(spec: SkillSpec, demos: list[Demonstration], path: str, events: Any) -> None:
+    """Body of the `train_spawned` child process."""
     try:
         model = train_skill(
             spec,

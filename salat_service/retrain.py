@@ -24,8 +24,9 @@ only if it is no worse: success rate not lower and error at most `ERROR_TOLERANC
 stored version that is not current (`SkillLibrary.history` shows why; `rollback` can still
 make it current), and a `rejected` event says why.
 
-Training runs in a spawned child process at nice +10 (`train_spawned`), driven by one
-background thread, one skill at a time; queries keep being answered by the current version.
+Training runs in a spawned child process at nice +10 in the idle scheduling class
+(`train_spawned`), driven by one background thread, one skill at a time; queries keep being
+answered by the current version.
 """
 
 from __future__ import annotations

@@ -7,6 +7,9 @@ covered end to end by test_define.py and test_e2e_teleop.py.
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -193,3 +196,18 @@ def test_accepted_demos_queue_one_run_and_the_thread_trains_it(rig) -> None:
         retrainer.close()
     assert library.versions("wave") == [1]
     assert library.current("wave").meta["n_store"] == 4  # ids 1-4; 5 is held out
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux scheduling classes")
+def test_training_processes_run_niced_in_the_idle_scheduling_class() -> None:
+    from salat_service.library import _lower_priority
+
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        before = os.getpriority(os.PRIO_PROCESS, child.pid)
+        _lower_priority(child.pid, 10)
+        assert os.getpriority(os.PRIO_PROCESS, child.pid) == min(19, before + 10)
+        assert os.sched_getscheduler(child.pid) == os.SCHED_IDLE
+    finally:
+        child.kill()
+        child.wait()

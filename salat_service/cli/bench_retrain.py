@@ -3,8 +3,8 @@
 One `salat serve` process (spawned) serves a planar skill; a client in this process asks
 it for trajectories back to back through Zenoh on 127.0.0.1, first for `--seconds` idle,
 then for `--seconds` after a `train` request, while the server's training child (spawned,
-nice +10) fits a new version of the skill's `--kind`. Latencies count successful answers;
-error replies are counted by code. The version served meanwhile is a quick TP-GMM made by
+nice +10, SCHED_IDLE) fits a new version of the skill's `--kind`. Latencies count successful
+answers; error replies are counted by code. The version served meanwhile is a quick TP-GMM made by
 the bench (what it answers with does not matter here; the training run's load does).
 """
 
