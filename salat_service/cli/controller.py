@@ -4,14 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 
-from ..client import SkillClient
 from ..controller import Controller
-from ..network import DEFAULT_ENDPOINT
-from ..router import client_config
+from ._connection import add_connection_args, open_client
 from .query import parse_params
-from .router import add_cfg_argument
 
 __all__ = ["register"]
 
@@ -41,21 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, help="trajectory length [s] (default the skill's)")
     p.add_argument("--repeat", type=int, default=1, help="trajectories to execute (default 1)")
     p.add_argument("--speed", type=float, default=1.0, help="execution time scale (default 1)")
-    p.add_argument(
-        "--config",
-        default=os.environ.get("SALAT_ZENOH_CONFIG"),
-        help="a Zenoh JSON5 config for the session (default $SALAT_ZENOH_CONFIG)",
-    )
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help=f"router or server endpoint (default: the config's, else {DEFAULT_ENDPOINT})",
-    )
-    add_cfg_argument(p)
-    p.add_argument("--namespace", default="salat", help="key namespace (default salat)")
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds per query (default 10)")
+    add_connection_args(p)
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     p.set_defaults(func=_run)
 
@@ -65,8 +47,7 @@ def _run(args: argparse.Namespace) -> int:
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     params = parse_params(args.param)
-    conf = client_config(args.config, args.cfg, connect=args.connect)
-    with SkillClient(config=conf, namespace=args.namespace, timeout=args.timeout) as client:
+    with open_client(args) as client:
         controller = Controller(client, args.robot, speed=args.speed)
         for _ in range(args.repeat):
             done = controller.run(args.skill, params, duration=args.duration)

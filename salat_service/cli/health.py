@@ -8,17 +8,15 @@ same certificates and login), looks for the servers' liveliness tokens
 from __future__ import annotations
 
 import argparse
-import os
 from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
 from ..client import SkillClient
-from ..network import DEFAULT_ENDPOINT
 from ..router import client_config
 from ..wire import Keys, WireError
-from .router import add_cfg_argument
+from ._connection import add_connection_args
 
 __all__ = ["Health", "check_health", "register"]
 
@@ -97,22 +95,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "each with a timeout; print one line and exit 0 when both answer, else 1."
         ),
     )
-    p.add_argument(
-        "--config",
-        default=os.environ.get("SALAT_ZENOH_CONFIG"),
-        help="a Zenoh JSON5 config for the session (default $SALAT_ZENOH_CONFIG)",
-    )
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help=f"router or server endpoint (default: the config's, else {DEFAULT_ENDPOINT})",
-    )
-    add_cfg_argument(p)
-    p.add_argument("--namespace", default="salat", help="key namespace (default salat)")
+    add_connection_args(p, timeout=3.0)
     p.add_argument("--server-id", help="require this server (default: any)")
-    p.add_argument("--timeout", type=float, default=3.0, help="seconds per query (default 3)")
     p.set_defaults(func=_run)
 
 

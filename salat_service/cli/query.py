@@ -16,10 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from ..client import SkillClient
 from ..errors import InputError
-from ..network import DEFAULT_ENDPOINT, session_config
 from ..wire import MODES, GenerateReply
+from ._connection import add_connection_args, open_client
 
 __all__ = ["format_reply", "parse_params", "register", "save_reply"]
 
@@ -48,16 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--n-steps", type=int, help="points per trajectory (default the skill's)")
     p.add_argument("--duration", type=float, help="execution time [s] (default the skill's)")
     p.add_argument("--save", type=Path, metavar="DIR", help="write .npy arrays, JSON and a PNG")
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help=f"server or router endpoint (default {DEFAULT_ENDPOINT})",
-    )
-    p.add_argument("--config", help="a Zenoh JSON5 config file for the client session")
-    p.add_argument("--namespace", default="salat", help="key namespace (default salat)")
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait (default 10)")
+    add_connection_args(p)
     p.set_defaults(func=_run)
 
 
@@ -82,11 +72,7 @@ def parse_params(items: Sequence[str]) -> dict[str, list[float]]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    connect = args.connect or ([] if args.config else [DEFAULT_ENDPOINT])
-    conf = session_config(
-        mode=None if args.config else "client", connect=connect, config_file=args.config
-    )
-    with SkillClient(config=conf, namespace=args.namespace, timeout=args.timeout) as client:
+    with open_client(args) as client:
         if args.skill is None:
             for s in client.skills():
                 version = "-" if s["version"] is None else f"v{s['version']}"

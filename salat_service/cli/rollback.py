@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..wire import pack
-from .skills import add_connection_args, open_client
+from ._connection import add_connection_args, open_client
 
 __all__ = ["register"]
 

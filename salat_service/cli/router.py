@@ -11,8 +11,9 @@ import zenoh
 
 from ..network import DEFAULT_ENDPOINT
 from ..router import router_config, run
+from ._connection import add_cfg_argument
 
-__all__ = ["add_cfg_argument", "register"]
+__all__ = ["register"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,18 +38,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_cfg_argument(p)
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     p.set_defaults(func=_run)
-
-
-def add_cfg_argument(p: argparse.ArgumentParser) -> None:
-    """Add `--cfg KEY:VALUE` (as `zenohd --cfg`), collected in `args.cfg`."""
-    p.add_argument(
-        "--cfg",
-        action="append",
-        default=[],
-        metavar="KEY:VALUE",
-        help="set a Zenoh config key to a JSON5 value, applied last, e.g. "
-        "'transport/auth/usrpwd/dictionary_file:\"/run/secrets/users\"' (repeatable)",
-    )
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -16,36 +16,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..client import SkillClient
 from ..errors import ConfigError
 from ..frames import LAYOUTS
-from ..network import DEFAULT_ENDPOINT, session_config
 from ..wire import pack
+from ._connection import add_connection_args, open_client
 
-__all__ = ["add_connection_args", "define_spec", "open_client", "register"]
-
-
-def add_connection_args(p: argparse.ArgumentParser) -> None:
-    """The options that reach a server: `--connect`, `--config`, `--namespace`, `--timeout`."""
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help=f"server or router endpoint (default {DEFAULT_ENDPOINT})",
-    )
-    p.add_argument("--config", help="a Zenoh JSON5 config file for the client session")
-    p.add_argument("--namespace", default="salat", help="key namespace (default salat)")
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait (default 10)")
-
-
-def open_client(args: argparse.Namespace) -> SkillClient:
-    """A `SkillClient` from the options of `add_connection_args`."""
-    connect = args.connect or ([] if args.config else [DEFAULT_ENDPOINT])
-    conf = session_config(
-        mode=None if args.config else "client", connect=connect, config_file=args.config
-    )
-    return SkillClient(config=conf, namespace=args.namespace, timeout=args.timeout)
+__all__ = ["define_spec", "register"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -15,7 +15,7 @@ from typing import Any
 
 from ..client import SkillClient
 from ..wire import pack, unpack
-from .skills import add_connection_args, open_client
+from ._connection import add_connection_args, open_client
 
 __all__ = ["register", "train_remote"]
 
