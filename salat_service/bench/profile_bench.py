@@ -1,0 +1,552 @@
+"""The profile_transfer benchmark: train each model kind as the server would, score on Panda.
+
+    results = run_profile_benchmark(ProfileBenchConfig(methods=("tpgmm",), n_test=10))
+    print(format_profile_table(summarize_profile(results)))
+
+For every (method, seed) the shipped skill `profile_transfer` is trained by
+`library.train_skill` on its own training demonstrations (`library.training_demos`: 16
+synthetic demonstrations of the 8 training queries, both modes), with the spec's model
+settings swapped for the method's and the run's seed. The mean trajectory of each test
+query (`sample_test_queries(n_test, seed)`, beyond the training range) is scored by
+`check_profile` with the robot placed by the spec (IK within 1 mm, joint limits, slot
+deviation, insertion). Models that can sample also draw `samples` latent samples per test
+query: the report gives the fraction of queries whose samples leave the source profile by
+both ends (both modes), and best-of-N, the fraction of queries with at least one sample
+passing the same check; that figure is reported beside the mean trajectory's, never
+instead of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError, InputError, choices
+from ..frames import LAYOUTS
+from ..kinematics import load_robot
+from ..library import train_skill, training_demos
+from ..models import MODEL_KINDS, Progress, model_class
+from ..skills import ModelSpec, SkillSpec, default_skills_dir, load_skill
+from .plots import _FAIL, _OK, _placed, _pyplot
+from .profile import (
+    PLACEMENT,
+    PROFILE_LENGTH,
+    PROFILE_TASK,
+    PROFILE_WIDTH,
+    SLOT_TOLERANCE,
+    check_profile,
+    profile_mode,
+    sample_test_queries,
+)
+from .runner import _mean_std, _pm
+
+__all__ = [
+    "CONDITIONS",
+    "PROFILE_SKILL",
+    "ProfileBenchConfig",
+    "ProfileResult",
+    "ProfileSummary",
+    "failed_conditions",
+    "format_profile_table",
+    "run_profile_benchmark",
+    "summarize_profile",
+    "write_profile_report",
+]
+
+PROFILE_SKILL = "profile_transfer"
+# The parts of `check_profile`'s success, in the order a trajectory meets them.
+CONDITIONS = (
+    "finite",
+    "starts_in_source",
+    "left_source",
+    "source_deviation",
+    "clear",
+    "entered_goal",
+    "goal_deviation",
+    "inserted",
+    "ik_ok",
+)
+_MODE_COLOURS = {1: "#9467bd", -1: "#ff7f0e", 0: "0.5"}
+_CASES_PLOTTED = 12
+_SOURCE_COLOUR, _GOAL_COLOUR = "#c6dbef", "0.8"
+
+
+@dataclass(frozen=True)
+class ProfileBenchConfig:
+    """What `run_profile_benchmark` runs.
+
+    Attributes:
+        methods: Model kinds (keys of `MODEL_KINDS`).
+        seeds: One run per seed: the model's seed and the seed of the test-query draw.
+        n_test: Test queries per seed.
+        samples: Latent samples per test query for mode coverage and best-of-N, for
+            models that can sample; 0 turns it off.
+        robot: Robot model name (`kinematics.load_robot`) the trajectories must run on.
+        skill: The skill's spec; `None` reads the shipped `skills/profile_transfer`.
+        out: Folder for trajectories, per-query results, plots and the report; `None`:
+            nothing is written.
+        model_overrides: Method → config fields to override (e.g. fewer epochs).
+        progress: Show a tqdm bar over (method, seed).
+    """
+
+    methods: tuple[str, ...] = tuple(MODEL_KINDS)
+    seeds: tuple[int, ...] = (0,)
+    n_test: int = 50
+    samples: int = 16
+    robot: str = "panda"
+    skill: SkillSpec | None = None
+    out: Path | None = None
+    model_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.methods:
+            raise ConfigError(f"no method selected; valid: {choices(MODEL_KINDS)}")
+        unknown = [m for m in (*self.methods, *self.model_overrides) if m not in MODEL_KINDS]
+        if unknown:
+            raise ConfigError(f"unknown method {unknown[0]!r}; valid: {choices(MODEL_KINDS)}")
+        if not self.seeds or any(
+            not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in self.seeds
+        ):
+            raise ConfigError(f"seeds must be non-negative integers, got {self.seeds!r}")
+        for name, low in (("n_test", 1), ("samples", 0)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ConfigError(f"{name} must be an integer >= {low}, got {value!r}")
+        if self.skill is not None and self.skill.task != PROFILE_TASK:
+            raise ConfigError(
+                f"skill {self.skill.name!r} does not have profile_transfer's frames "
+                f"(source, goal: pose2d) in 3D"
+            )
+
+
+@dataclass(frozen=True)
+class ProfileResult:
+    """One (method, seed) run.
+
+    Attributes:
+        method: Model kind.
+        seed: The run's seed.
+        train_source: Where the training demonstrations came from.
+        n_train: Training demonstrations.
+        n_test: Test queries.
+        success: Success rate of the mean trajectories.
+        failures: Condition (`CONDITIONS`) → fraction of test queries whose mean
+            trajectory fails it (a trajectory can fail several).
+        mean_modes: `"+1"`, `"-1"`, `"0"` → fraction of mean trajectories leaving the
+            source by that end (0: never leaving its span).
+        n_samples: Samples drawn per query (0: off, or the model cannot sample).
+        both_modes: Fraction of test queries whose samples include both modes (`None`
+            without samples).
+        sample_modes: Like `mean_modes`, over all samples.
+        sample_success: Fraction of single samples passing the check.
+        best_of: Fraction of test queries with at least one passing sample.
+        train_s: Training time [s].
+    """
+
+    method: str
+    seed: int
+    train_source: str
+    n_train: int
+    n_test: int
+    success: float
+    failures: dict[str, float]
+    mean_modes: dict[str, float]
+    n_samples: int
+    both_modes: float | None
+    sample_modes: dict[str, float] | None
+    sample_success: float | None
+    best_of: float | None
+    train_s: float
+
+
+@dataclass(frozen=True)
+class ProfileSummary:
+    """Results of one method over seeds: means and standard deviations."""
+
+    method: str
+    n_seeds: int
+    train_source: str
+    success: tuple[float, float]
+    failures: dict[str, float]
+    mean_modes: dict[str, float]
+    n_samples: int
+    both_modes: tuple[float, float] | None
+    sample_success: tuple[float, float] | None
+    best_of: tuple[float, float] | None
+    train_s: tuple[float, float]
+
+
+def failed_conditions(details: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Which conditions of `check_profile`'s success each trajectory fails.
+
+    Args:
+        details: What `check_profile` returned.
+
+    Returns:
+        Condition (those of `CONDITIONS` present; `ik_ok` only when a robot was checked)
+        → `(N,)` booleans, true where the trajectory fails it. A trajectory succeeds
+        exactly when it fails none.
+    """
+    out = {}
+    for c in (c for c in CONDITIONS if c in details):
+        passed = details[c] < SLOT_TOLERANCE if c.endswith("_deviation") else details[c]
+        out[c] = ~passed
+    return out
+
+
+def _modes(mode: np.ndarray) -> dict[str, float]:
+    return {f"{m:+d}" if m else "0": float(np.mean(mode == m)) for m in (1, -1, 0)}
+
+
+def _spec_for(spec: SkillSpec, method: str, seed: int, overrides: Mapping[str, Any]) -> SkillSpec:
+    """The skill trained as `method`: the spec's settings where it is its own kind, the seed."""
+    settings = dict(spec.model.settings) if method == spec.model.kind else {}
+    if "seed" in {f.name for f in dataclasses.fields(model_class(method).config_class)}:
+        settings["seed"] = seed
+    settings.update(overrides)
+    return dataclasses.replace(spec, model=ModelSpec(method, settings))
+
+
+def _score(
+    trajectories: np.ndarray, queries: np.ndarray, spec: SkillSpec, robot: Any
+) -> dict[str, np.ndarray]:
+    return check_profile(
+        trajectories,
+        queries,
+        robot=robot,
+        placement=PLACEMENT if spec.placement is None else spec.placement,
+        duration=spec.duration,
+    )
+
+
+def _run_one(
+    spec: SkillSpec,
+    method: str,
+    seed: int,
+    demos: list[Any],
+    source: str,
+    robot: Any,
+    cfg: ProfileBenchConfig,
+    bar: Any,
+) -> ProfileResult:
+    run_spec = _spec_for(spec, method, seed, cfg.model_overrides.get(method, {}))
+    stage = [""]
+
+    def progress(event: Progress) -> None:
+        if event.stage != stage[0]:
+            stage[0] = event.stage
+            bar.set_postfix_str(f"{method} seed {seed}: {event.stage}")
+
+    t0 = time.perf_counter()
+    model = train_skill(run_spec, demos, progress=progress)
+    train_s = time.perf_counter() - t0
+
+    bar.set_postfix_str(f"{method} seed {seed}: scoring")
+    queries = sample_test_queries(cfg.n_test, seed)
+    A, b = PROFILE_TASK.frames_from_params(queries)
+    mean = model.generate(A, b, n_steps=spec.n_steps).trajectories
+    details = _score(mean, queries, spec, robot)
+    failed = failed_conditions(details)
+
+    sampled = None
+    if cfg.samples:
+        try:
+            samples = model.sample(A, b, cfg.samples, seed=seed, n_steps=spec.n_steps).trajectories
+        except InputError:
+            samples = None  # this kind generates the mean only
+        if samples is not None:
+            m, s = samples.shape[:2]
+            flat = samples.reshape(m * s, *samples.shape[2:])
+            rows = np.repeat(queries, s, axis=0)
+            passed = _score(flat, rows, spec, robot)["success"].reshape(m, s)
+            modes = profile_mode(flat, rows).reshape(m, s)
+            sampled = (samples, modes, passed)
+
+    result = ProfileResult(
+        method=method,
+        seed=seed,
+        train_source=source,
+        n_train=len(demos),
+        n_test=len(queries),
+        success=float(details["success"].mean()),
+        failures={c: float(v.mean()) for c, v in failed.items()},
+        mean_modes=_modes(details["mode"]),
+        n_samples=0 if sampled is None else cfg.samples,
+        both_modes=None
+        if sampled is None
+        else float(((sampled[1] == 1).any(1) & (sampled[1] == -1).any(1)).mean()),
+        sample_modes=None if sampled is None else _modes(sampled[1]),
+        sample_success=None if sampled is None else float(sampled[2].mean()),
+        best_of=None if sampled is None else float(sampled[2].any(1).mean()),
+        train_s=train_s,
+    )
+    if cfg.out is not None:
+        _write_run(Path(cfg.out), result, queries, mean, details, sampled)
+    return result
+
+
+def _write_run(
+    out: Path,
+    result: ProfileResult,
+    queries: np.ndarray,
+    mean: np.ndarray,
+    details: dict[str, np.ndarray],
+    sampled: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+) -> None:
+    """Trajectories, per-query results and plots of one run under `out/<method>/seed<k>/`."""
+    folder = out / result.method / f"seed{result.seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    np.save(folder / "trajectories.npy", mean)
+    np.savetxt(folder / "queries.csv", queries, delimiter=",", fmt="%.9f")
+    per_query: dict[str, Any] = {
+        "method": result.method,
+        "seed": result.seed,
+        "columns": [f"{f.name}.{p}" for f in PROFILE_TASK.frames for p in LAYOUTS[f.layout].fields],
+        "success": details["success"].tolist(),
+        "details": {k: v.tolist() for k, v in details.items() if k != "success"},
+        "samples": None,
+    }
+    title = f"profile_transfer / {result.method} / seed {result.seed}"
+    _plot_cases(
+        mean, queries, details["success"], folder / "cases.png", f"{title}: {result.success:.2f}"
+    )
+    if sampled is not None:
+        samples, modes, passed = sampled
+        # Best of N: the first passing sample, else the first sample.
+        index = passed.argmax(axis=1)
+        np.save(folder / "best_of_trajectories.npy", samples[np.arange(len(samples)), index])
+        per_query["samples"] = {
+            "n": int(samples.shape[1]),
+            "modes": modes.tolist(),
+            "success": passed.tolist(),
+            "best_index": index.tolist(),
+        }
+        _plot_samples(
+            samples,
+            modes,
+            mean,
+            queries,
+            folder / "samples.png",
+            f"{title}: {samples.shape[1]} latent samples per query, coloured by exit end; "
+            f"both modes in {result.both_modes:.2f} of queries",
+        )
+    (folder / "results.json").write_text(json.dumps(per_query, indent=1, allow_nan=False))
+
+
+def _draw_profiles(ax: Any, query: np.ndarray) -> None:
+    """Both profiles from above (source blue, goal grey), the goal's entry (−x) end marked."""
+    from matplotlib.patches import Polygon
+
+    half_l, half_w = PROFILE_LENGTH / 2, PROFILE_WIDTH / 2
+    body = np.array([[-half_l, -half_w], [half_l, -half_w], [half_l, half_w], [-half_l, half_w]])
+    for pose, colour in ((query[:3], _SOURCE_COLOUR), (query[3:], _GOAL_COLOUR)):
+        ax.add_patch(Polygon(_placed(body, pose), facecolor=colour, edgecolor="0.4", lw=0.5))
+        ax.plot(*_placed(np.array([[-half_l, 0.0], [half_l, 0.0]]), pose).T, color="0.4", lw=0.4)
+    ax.plot(*_placed(np.array([[-half_l, 0.0]]), query[3:]).T, "k>", markersize=3)
+
+
+def _grid(n: int, title: str) -> tuple[Any, Any, list[Any]]:
+    plt = _pyplot()
+    cols = min(n, 4)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.8 * cols, 2.8 * rows), squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.set_axis_off()
+    fig.suptitle(title, fontsize=8)
+    return plt, fig, list(axes.flat[:n])
+
+
+def _finish(plt: Any, fig: Any, axes: list[Any], path: Path, bottom: float = 0.0) -> None:
+    for i, ax in enumerate(axes):
+        ax.set_aspect("equal")
+        ax.autoscale_view()
+        ax.tick_params(labelsize=5)
+        ax.set_title(f"query {i}", fontsize=7)
+    fig.tight_layout(rect=(0.0, bottom, 1.0, 1.0))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_cases(
+    mean: np.ndarray, queries: np.ndarray, success: np.ndarray, path: Path, title: str
+) -> None:
+    """Top view [m] of the first test cases: profiles and the mean trajectory, green/red."""
+    n = min(len(mean), _CASES_PLOTTED)
+    plt, fig, axes = _grid(
+        n, title + " (top view [m]; source profile blue, goal grey; green: success)"
+    )
+    for i, ax in enumerate(axes):
+        _draw_profiles(ax, queries[i])
+        colour = _OK if success[i] else _FAIL
+        ax.plot(mean[i, :, 0], mean[i, :, 1], color=colour, lw=1.0)
+        ax.plot(*mean[i, 0, :2], "o", color=colour, markersize=2.5)
+    _finish(plt, fig, axes, path)
+
+
+def _plot_samples(
+    samples: np.ndarray,
+    modes: np.ndarray,
+    mean: np.ndarray,
+    queries: np.ndarray,
+    path: Path,
+    title: str,
+) -> None:
+    """Top view [m] of the first test cases' samples, coloured by the end they leave by."""
+    from matplotlib.lines import Line2D
+
+    n = min(len(samples), _CASES_PLOTTED // 2)
+    plt, fig, axes = _grid(n, title)
+    for i, ax in enumerate(axes):
+        _draw_profiles(ax, queries[i])
+        for traj, mode in zip(samples[i], modes[i], strict=True):
+            ax.plot(traj[:, 0], traj[:, 1], color=_MODE_COLOURS[int(mode)], lw=0.6, alpha=0.7)
+        ax.plot(mean[i, :, 0], mean[i, :, 1], "k--", lw=0.8)
+    handles = [
+        Line2D([], [], color=c, label=f"mode {m:+d}" if m else "no exit")
+        for m, c in _MODE_COLOURS.items()
+    ]
+    handles.append(Line2D([], [], color="k", ls="--", label="mean latent"))
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=6, frameon=False)
+    _finish(plt, fig, axes, path, bottom=0.05)
+
+
+def run_profile_benchmark(cfg: ProfileBenchConfig) -> list[ProfileResult]:
+    """Run every (method, seed) of `cfg`, one training at a time.
+
+    With `cfg.out`, each run's mean trajectories (`trajectories.npy`), test queries
+    (`queries.csv`), per-query check results and sample modes (`results.json`), best-of-N
+    trajectories and plots (`cases.png`, `samples.png`) are written under
+    `out/<method>/seed<k>/`; `write_profile_report` adds the summary.
+
+    Returns:
+        One `ProfileResult` per run, in method, seed order.
+
+    Raises:
+        ConfigError, DatasetError, InputError: Bad configuration or data.
+    """
+    from tqdm import tqdm
+
+    spec = cfg.skill if cfg.skill is not None else _shipped_spec()
+    demos, source = training_demos(spec)
+    robot = load_robot(cfg.robot)
+    runs = [(m, s) for m in cfg.methods for s in cfg.seeds]
+    results = []
+    with tqdm(runs, desc="bench profile", unit="run", disable=not cfg.progress) as bar:
+        for method, seed in bar:
+            results.append(_run_one(spec, method, seed, demos, source, robot, cfg, bar))
+    return results
+
+
+def _shipped_spec() -> SkillSpec:
+    return load_skill(default_skills_dir() / PROFILE_SKILL)
+
+
+def summarize_profile(results: Sequence[ProfileResult]) -> list[ProfileSummary]:
+    """Aggregate results over seeds, per method, in first-seen order."""
+    groups: dict[str, list[ProfileResult]] = {}
+    for r in results:
+        groups.setdefault(r.method, []).append(r)
+
+    def over(rs: list[ProfileResult], name: str) -> tuple[float, float] | None:
+        values = [getattr(r, name) for r in rs]
+        return None if any(v is None for v in values) else _mean_std(values)
+
+    def mean_of(dicts: list[dict[str, float]]) -> dict[str, float]:
+        return {k: float(np.mean([d[k] for d in dicts])) for k in dicts[0]}
+
+    return [
+        ProfileSummary(
+            method=method,
+            n_seeds=len(rs),
+            train_source=rs[0].train_source,
+            success=_mean_std([r.success for r in rs]),
+            failures=mean_of([r.failures for r in rs]),
+            mean_modes=mean_of([r.mean_modes for r in rs]),
+            n_samples=min(r.n_samples for r in rs),
+            both_modes=over(rs, "both_modes"),
+            sample_success=over(rs, "sample_success"),
+            best_of=over(rs, "best_of"),
+            train_s=_mean_std([r.train_s for r in rs]),
+        )
+        for method, rs in groups.items()
+    ]
+
+
+def format_profile_table(summaries: Sequence[ProfileSummary]) -> str:
+    """Markdown tables: success and mode coverage per method, then failures by condition."""
+    n = max((s.n_samples for s in summaries), default=0)
+    head = [
+        "method",
+        "seeds",
+        "success (mean traj.)",
+        f"best of {n or 'N'} samples",
+        "queries with both modes",
+        "single-sample success",
+        "mean traj. exit +1 / −1 / none",
+        "train [s]",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in summaries:
+        modes = " / ".join(f"{s.mean_modes[k]:.2f}" for k in ("+1", "-1", "0"))
+        cells = [
+            s.method,
+            str(s.n_seeds),
+            _pm(s.success),
+            _pm(s.best_of),
+            _pm(s.both_modes),
+            _pm(s.sample_success),
+            modes,
+            f"{s.train_s[0]:.1f} ± {s.train_s[1]:.1f}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    conditions = [c for c in CONDITIONS if any(c in s.failures for s in summaries)]
+    lines += [
+        "",
+        "Fraction of test queries whose mean trajectory fails each condition (mean over seeds):",
+        "",
+        "| method | " + " | ".join(conditions) + " |",
+        "|" + "---|" * (len(conditions) + 1),
+    ]
+    for s in summaries:
+        cells = [f"{s.failures[c]:.2f}" if c in s.failures else "–" for c in conditions]
+        lines.append(f"| {s.method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_profile_report(
+    results: Sequence[ProfileResult], out: str | os.PathLike[str], *, command: str = ""
+) -> None:
+    """Write `results.md` (tables, data source, plots) and `results.json` (every run) into `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = summarize_profile(results)
+    md = [f"`{command}`", ""] if command else []
+    md += [format_profile_table(summaries), ""]
+    md += [f"Training data: {summaries[0].train_source}." if summaries else ""]
+    md += [
+        "",
+        "Conditions: `starts_in_source`, `left_source` (through a slot end), `source_deviation`"
+        f" / `goal_deviation` (≥ {SLOT_TOLERANCE * 1e3:.0f} mm from the slot axis inside a "
+        "profile), `clear` (no profile body, not under the table), `entered_goal` (through its"
+        " −x end), `inserted`, `ik_ok` (IK within 1 mm at every waypoint, joint limits).",
+        "",
+        "Plots: `<method>/seed<k>/cases.png` (mean trajectories, top view) and, for models "
+        "that sample, `<method>/seed<k>/samples.png` (samples coloured by exit end).",
+    ]
+    (out / "results.md").write_text("\n".join(md) + "\n")
+    payload = {
+        "command": command,
+        "runs": [dataclasses.asdict(r) for r in results],
+        "summary": [dataclasses.asdict(s) for s in summaries],
+    }
+    (out / "results.json").write_text(json.dumps(payload, indent=1, allow_nan=False) + "\n")
