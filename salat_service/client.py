@@ -40,7 +40,9 @@ from .wire import (
 __all__ = ["SkillClient"]
 
 _ENCODING = zenoh.Encoding(ENCODING)
-_RETRIED = (ErrorCode.OVERLOADED, ErrorCode.TIMEOUT)
+# `no_server` too: a query routed to a replica that dies gets no reply at all, and
+# asked again it reaches a live one.
+_RETRIED = (ErrorCode.OVERLOADED, ErrorCode.TIMEOUT, ErrorCode.NO_SERVER)
 
 
 class SkillClient:
@@ -57,9 +59,10 @@ class SkillClient:
             `tcp/127.0.0.1:7447`.
         namespace: The servers' key namespace.
         timeout: Seconds to wait for an answer.
-        retries: How many times to ask again after `overloaded` or `timeout` (every
-            query is idempotent), waiting 50 ms, 100 ms, 200 ms, ... in between; with
-            several replicas the repeat reaches whichever Zenoh routes it to.
+        retries: How many times to ask again after `overloaded`, `timeout` or
+            `no_server` (every query is idempotent), waiting 50 ms, 100 ms, 200 ms, ...
+            in between; with several replicas the repeat reaches whichever Zenoh routes
+            it to (a killed replica's queries in flight end as `no_server` or `timeout`).
 
     Raises:
         WireError: `no_server` when a client-mode session finds nothing to connect to.

@@ -355,11 +355,11 @@ def _train_child(spec: SkillSpec, demos: list[Demonstration], path: str, events:
 
 
 # ---------------------------------------------------------------------------- files
-def _write_atomic(path: Path, text: str) -> None:
+def _write_atomic(path: Path, content: str | bytes) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb" if isinstance(content, bytes) else "w") as f:
+            f.write(content)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -568,6 +568,75 @@ class SkillLibrary:
             mv = ModelVersion(name, version, model, info)
             if activate:
                 self._swap(mv)
+            return mv
+
+    def import_version(
+        self,
+        name: str,
+        version: int,
+        data: bytes,
+        sha256: str,
+        meta: Mapping[str, Any] | None = None,
+    ) -> ModelVersion:
+        """Store a model file made elsewhere (another replica's) under its number; make it current.
+
+        The version keeps the number and metadata it was given. A stored version of that
+        number with the same content is only made current; one with other content (trained
+        here at the same time) is moved aside as `v<n>.<sha256[:12]>.replaced.safetensors`
+        (and `.json`), kept but no longer listed.
+
+        Args:
+            name: The skill.
+            version: Its version number (>= 1).
+            data: The model file's bytes (the SkillModel file format).
+            sha256: The file's SHA-256 as announced (hex); checked against `data`.
+            meta: Its metadata (the other replica's version JSON).
+
+        Returns:
+            The version, now current.
+
+        Raises:
+            ModelFormatError: `data` does not hash to `sha256` or is not a model file.
+            ConfigError: The model does not fit the skill (frames, dimension).
+        """
+        spec = self.spec(name)
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != sha256:
+            raise ModelFormatError(
+                f"skill {name!r} version {version}: received {len(data)} bytes hash to "
+                f"{digest[:12]}..., the announcement says {sha256[:12]}..."
+            )
+        with self._lock:
+            folder = self.skill_dir(name)
+            folder.mkdir(parents=True, exist_ok=True)
+            path = self.model_path(name, version)
+            if path.is_file() and _sha256(path) == sha256:
+                mv = self._read_version(name, version)
+                self._swap(mv)
+                return mv
+            incoming = folder / f".import-v{version:06d}{_MODEL_SUFFIX}"
+            _write_atomic(incoming, data)
+            try:
+                model = load_model(incoming)
+            except Exception:
+                incoming.unlink()
+                raise
+            if model.dim_ != spec.dim or model.n_frames_ != len(spec.frames):
+                incoming.unlink()
+                raise ConfigError(
+                    f"skill {name!r} needs a model of {len(spec.frames)} frames in {spec.dim}D; "
+                    f"imported version {version} has {model.n_frames_} frames in {model.dim_}D"
+                )
+            if path.is_file():
+                aside = f"{path.stem}.{_sha256(path)[:12]}.replaced"
+                os.replace(path, folder / f"{aside}{_MODEL_SUFFIX}")
+                if path.with_suffix(".json").is_file():
+                    os.replace(path.with_suffix(".json"), folder / f"{aside}.json")
+            os.replace(incoming, path)
+            info = {**(meta or {}), "skill": name, "version": version, "sha256": sha256}
+            _write_atomic(path.with_suffix(".json"), json.dumps(info, indent=1))
+            mv = ModelVersion(name, version, model, info)
+            self._swap(mv)
             return mv
 
     def version_meta(self, name: str, version: int) -> dict[str, Any]:

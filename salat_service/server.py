@@ -113,6 +113,8 @@ class SkillServer:
         config: Server settings.
         handlers: Extra queryables: key expression → `Handler`, answered by the same
             worker pool with the same error replies (for train, define, teleop control).
+        on_open: Called with the open session before any queryable is declared (to catch
+            up with other replicas and queue training before the first query arrives).
     """
 
     def __init__(
@@ -121,12 +123,14 @@ class SkillServer:
         zenoh_config: zenoh.Config,
         config: ServerConfig | None = None,
         handlers: Mapping[str, Handler] | None = None,
+        on_open: Callable[[zenoh.Session], None] | None = None,
     ) -> None:
         self.service = service
         self.config = config or ServerConfig()
         self.keys = Keys(self.config.namespace)
         self._zenoh_config = zenoh_config
         self._handlers = dict(handlers or {})
+        self._on_open = on_open
         self._queue: queue.SimpleQueue = queue.SimpleQueue()  # bounded by _admit
         self._workers: list[threading.Thread] = []
         self._entities: list[Any] = []
@@ -170,6 +174,8 @@ class SkillServer:
                 t.start()
                 self._workers.append(t)
             s = self._session
+            if self._on_open is not None:
+                self._on_open(s)
             queryables = [
                 ("list", self.keys.skills),
                 ("info", self.keys.info("*")),
@@ -363,6 +369,8 @@ class ServeOptions:
         mode: Zenoh mode; default the config file's, else `peer`.
         train: Train skills that have no model yet, in the background while serving.
         progress: Show a progress bar while training.
+        replicate: Publish new current versions to the other replicas and import theirs
+            (`replication.Replicator`); catch up with them at start, before training.
         server: Server settings (namespace, id, workers, queue).
     """
 
@@ -374,6 +382,7 @@ class ServeOptions:
     mode: str | None = None
     train: bool = True
     progress: bool = True
+    replicate: bool = True
     server: ServerConfig = field(default_factory=ServerConfig)
 
     def zenoh_config(self) -> zenoh.Config:
@@ -398,10 +407,13 @@ def serve(options: ServeOptions, stop: threading.Event) -> None:
     Training, first and re-, runs in a spawned lower-priority process driven by one
     background thread (`retrain.Retrainer`, thread `retrain.TRAINING_THREAD`), so that queries
     keep this process's GIL; skills without a model answer `not_trained` meanwhile. On
-    stop, the training process is terminated.
+    stop, the training process is terminated. With `options.replicate`, versions are
+    shared with the other servers on the same keys (`replication.py`): the process first
+    catches up with them, then starts training what is still missing.
     """
     from .library import SkillLibrary, default_data_dir, defined_specs
     from .operations import Operations
+    from .replication import Replicator
     from .retrain import Retrainer
     from .skills import load_skills
     from .store import DemoStore
@@ -423,10 +435,22 @@ def serve(options: ServeOptions, stop: threading.Event) -> None:
     with DemoStore(library.data_dir) as store:
         retrainer = Retrainer(library, store, progress=options.progress)
         handlers = Operations(library, retrainer, store, keys).handlers()
-        # Queued before the first query can arrive: untrained skills answer `queued`.
-        retrainer.start(train_untrained=options.train)
+        replicator = None
+        if options.replicate:
+            replicator = Replicator(library, keys, str(options.server.server_id))
+            handlers.update(replicator.handlers())
+
+        def on_open(session: zenoh.Session) -> None:
+            # Before the queryables: what another replica has is imported, not retrained,
+            # and untrained skills answer `queued` from the first query on.
+            if replicator is not None:
+                replicator.start(session)
+            retrainer.start(train_untrained=options.train)
+
         try:
-            with SkillServer(service, zconf, options.server, handlers=handlers) as server:
+            with SkillServer(
+                service, zconf, options.server, handlers=handlers, on_open=on_open
+            ) as server:
                 teleop = TeleopService(
                     server.session, library.spec, store, keys=keys, on_outcome=retrainer.on_outcome
                 )
@@ -448,7 +472,11 @@ def serve(options: ServeOptions, stop: threading.Event) -> None:
                 finally:
                     library.close()  # a training process is terminated now
                     retrainer.close(timeout=3.0)  # its last events go out before the close
+                    if replicator is not None:
+                        replicator.close()
                     teleop.close()
         finally:  # also when the server could not start
             library.close()
             retrainer.close()
+            if replicator is not None:
+                replicator.close()

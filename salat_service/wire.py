@@ -293,6 +293,14 @@ class Keys:
         """A skill's events (training progress, new versions)."""
         return f"{self.namespace}/events/{skill}"
 
+    def models(self, skill: str = "*") -> str:
+        """Announcements of a skill's current model version (replication)."""
+        return f"{self.namespace}/models/{skill}"
+
+    def model(self, skill: str = "*", version: int | str = "*") -> str:
+        """A model version's file (`<version>` a number), or `current` (replication)."""
+        return f"{self.namespace}/models/{skill}/{version}"
+
     def teleop(self, skill: str = "*", session: str = "*") -> str:
         """A teleoperation sample stream."""
         return f"{self.namespace}/teleop/{skill}/{session}"

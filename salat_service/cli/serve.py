@@ -57,6 +57,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "request still runs)",
     )
     p.add_argument("--no-progress", action="store_true", help="no training progress bar")
+    p.add_argument(
+        "--replicate",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="share model versions with the other servers on the same keys: announce new "
+        "current versions, import theirs (checked by SHA-256), catch up at start (default on)",
+    )
     p.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     p.set_defaults(func=_run)
 
@@ -74,6 +81,7 @@ def _run(args: argparse.Namespace) -> int:
         mode=args.mode,
         train=not args.no_train,
         progress=not args.no_progress,
+        replicate=args.replicate,
         server=ServerConfig(
             namespace=args.namespace,
             server_id=args.server_id,
