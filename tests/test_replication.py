@@ -274,3 +274,53 @@ def test_bench_replicas_measures_both_counts_and_the_propagation() -> None:
     assert all(r.errors == {} and r.rate > 0 for r in figures.rows)
     assert len(figures.propagation_ms) == 1 and figures.propagation_ms[0] > 0
     assert "New version to every replica (2 replicas" in format_replica_table(figures)
+
+
+def test_the_cell_policy_lets_servers_and_ops_read_model_keys_and_not_robots(
+    tmp_path: Path,
+) -> None:
+    """With deploy/router.json5 (TLS, logins, ACL): the model keys of replication."""
+    from cell_helpers import Cell
+
+    cell = Cell(tmp_path)
+    received: dict[str, list[str]] = {"server": [], "ops": [], "robot": []}
+
+    def answer(query: zenoh.Query) -> None:
+        with query:
+            query.reply(query.key_expr, pack({"skill": "docker"}))
+
+    try:
+        with (
+            cell.open("server") as replica,
+            replica.declare_queryable("salat/models/*/*", answer, complete=True),
+        ):
+            sessions = {role: cell.open(role) for role in received}
+            try:
+                subs = [
+                    s.declare_subscriber(
+                        "salat/models/*", lambda x, r=role: received[r].append(str(x.key_expr))
+                    )
+                    for role, s in sessions.items()
+                ]
+                time.sleep(0.3)  # the declarations reach the router
+                answers = {
+                    role: [
+                        r.ok is not None for r in s.get("salat/models/docker/current", timeout=2)
+                    ]
+                    for role, s in sessions.items()
+                }
+                replica.put("salat/models/docker", pack({"skill": "docker"}))
+                time.sleep(0.3)
+                for sub in subs:
+                    sub.undeclare()
+            finally:
+                for s in sessions.values():
+                    s.close()
+    finally:
+        cell.close()
+    assert answers == {"server": [True], "ops": [True], "robot": []}
+    assert received == {
+        "server": ["salat/models/docker"],
+        "ops": ["salat/models/docker"],
+        "robot": [],
+    }
