@@ -1,17 +1,23 @@
 """Replicas behind one router: model versions reach every replica, a late one catches up,
 clients keep being answered while replicas are killed.
 
-Topology: separate processes on 127.0.0.1 (not network namespaces): `salat router` with a
-plain tcp listener, and `salat serve` replicas `a`, `b` (then `c`) as its clients, each
-with its own data folder, serving one small TP-GMM skill. The test's clients connect to
-the router too; a get with `QueryTarget.ALL` reaches every replica, which is how each
-replica's own state is read.
+Topology: `salat router` with a plain tcp listener, and `salat serve` replicas `a`, `b`
+(then `c`) as its clients, each with its own data folder, serving one small TP-GMM skill.
+Where the test runs as root and `ip netns` works, every one of these processes runs in its
+own network namespace with its own address (a veth pair to a bridge in the test's
+namespace, 10.231.<n>.0/24: separate hosts as far as the network goes), and the tests'
+ids say `[netns]`; elsewhere they are separate processes on 127.0.0.1 (`[loopback]`). The
+test's clients connect to the router; a get with `QueryTarget.ALL` reaches every replica,
+which is how each replica's own state is read.
 """
 
 from __future__ import annotations
 
+import os
+import random
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -23,7 +29,6 @@ from typing import Any
 
 import pytest
 import zenoh
-from cell_helpers import wait_port
 from service_helpers import LINE, free_port, line_demos, write_skill
 from test_server import CLI, QUERY, stop
 
@@ -42,20 +47,85 @@ SPEC = {
     "training": {"source": "synthetic:docker", "n_demos": 6, "seed": 1},
 }
 KEYS = Keys()
+HOSTS = ("router", "a", "b", "c")
+
+
+def _netns_works() -> bool:
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        return False
+    probe = f"salatprobe{os.getpid()}"
+    if subprocess.run(["ip", "netns", "add", probe], capture_output=True).returncode:
+        return False
+    subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+    return True
+
+
+TOPOLOGY = "netns" if _netns_works() else "loopback"
+
+
+class Network:
+    """A host per process: a network namespace each on a bridge, or 127.0.0.1 for all."""
+
+    def __init__(self, topology: str) -> None:
+        self.netns = topology == "netns"
+        self.tag = str(os.getpid() % 100000)
+        self.subnet = f"10.231.{random.randrange(1, 255)}"
+        self.bridge = f"slbr{self.tag}"
+        if self.netns:
+            self._ip("link", "add", self.bridge, "type", "bridge")
+            self._ip("addr", "add", f"{self.subnet}.1/24", "dev", self.bridge)
+            self._ip("link", "set", self.bridge, "up")
+            for name in HOSTS:
+                ns, veth = self._ns(name), f"sl{self.tag}{name}"
+                self._ip("netns", "add", ns)
+                self._ip("link", "add", veth, "type", "veth", "peer", "name", "eth0", "netns", ns)
+                self._ip("link", "set", veth, "master", self.bridge, "up")
+                self._ip("-n", ns, "addr", "add", f"{self.address(name)}/24", "dev", "eth0")
+                self._ip("-n", ns, "link", "set", "eth0", "up")
+                self._ip("-n", ns, "link", "set", "lo", "up")
+
+    def _ns(self, name: str) -> str:
+        return f"salat{self.tag}-{name}"
+
+    @staticmethod
+    def _ip(*args: str) -> None:
+        subprocess.run(["ip", *args], check=True, capture_output=True)
+
+    def address(self, name: str) -> str:
+        if not self.netns:
+            return "127.0.0.1"
+        return f"{self.subnet}.{HOSTS.index(name) + 2}"
+
+    def run(self, name: str, *args: str) -> subprocess.Popen:
+        """`salat <args>` on host `name` (`ip netns exec` execs it: the pid is salat's)."""
+        wrap = ["ip", "netns", "exec", self._ns(name)] if self.netns else []
+        return subprocess.Popen(
+            [*wrap, sys.executable, "-c", CLI, *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+
+    def close(self) -> None:
+        if self.netns:
+            for name in HOSTS:  # the veth pairs go with their namespaces
+                subprocess.run(["ip", "netns", "del", self._ns(name)], capture_output=True)
+            subprocess.run(["ip", "link", "del", self.bridge], capture_output=True)
 
 
 @dataclass
 class Cluster:
     root: Path
+    network: Network
     endpoint: str
     router: subprocess.Popen
     replicas: dict[str, subprocess.Popen] = field(default_factory=dict)
 
     def start(self, name: str, *extra: str) -> subprocess.Popen:
-        cmd = [sys.executable, "-c", CLI, "serve", "--mode", "client", "--connect", self.endpoint]
+        cmd = ["serve", "--mode", "client", "--connect", self.endpoint]
         cmd += ["--skills-dir", str(self.root / "skills"), "--data-dir", str(self.root / name)]
         cmd += ["--server-id", name, "--no-progress", *extra]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        proc = self.network.run(name, *cmd)
         self.replicas[name] = proc
         return proc
 
@@ -91,30 +161,51 @@ class Cluster:
             time.sleep(0.1)
 
 
-@pytest.fixture(scope="module")
-def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
+def wait_listening(host: str, port: int, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + 30
+    while True:
+        assert proc.poll() is None, proc.communicate()[0]
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return
+        except OSError:
+            assert time.monotonic() < deadline, f"nothing listens on {host}:{port}"
+            time.sleep(0.05)
+
+
+@pytest.fixture(scope="module", params=[TOPOLOGY])
+def cluster(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Cluster]:
     root = tmp_path_factory.mktemp("replicas")
     write_skill(root / "skills", SPEC)
     SkillLibrary({SKILL: SkillSpec.from_dict(SPEC)}, root / "a").train(SKILL, line_demos())
     shutil.copytree(root / "a", root / "b")  # both start from the same version 1
-    port = free_port()
-    router = subprocess.Popen(
-        [sys.executable, "-c", CLI, "router", "--listen", f"tcp/127.0.0.1:{port}"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    cluster = Cluster(root, f"tcp/127.0.0.1:{port}", router)
+    network = Network(request.param)
     try:
-        wait_port(port, router)
-        for name in ("a", "b"):
-            cluster.start(name, "--no-train")
-        cluster.wait_for({"a", "b"}, lambda c: len(set(c.values())) == 1)
-        yield cluster
+        host = network.address("router")
+        port = 7447 if network.netns else free_port()  # a fresh namespace has every port
+        router = network.run("router", "router", "--listen", f"tcp/{host}:{port}")
+        cluster = Cluster(root, network, f"tcp/{host}:{port}", router)
+        try:
+            wait_listening(host, port, router)
+            for name in ("a", "b"):
+                cluster.start(name, "--no-train")
+            cluster.wait_for({"a", "b"}, lambda c: len(set(c.values())) == 1)
+            if network.netns:  # each in a namespace of its own, not this process's
+                here = os.readlink("/proc/self/ns/net")
+                spaces = {
+                    os.readlink(f"/proc/{p.pid}/ns/net")
+                    for p in [router, *cluster.replicas.values()]
+                }
+                assert len(spaces) == 3 and here not in spaces
+            yield cluster
+        finally:
+            for proc in cluster.replicas.values():
+                stop(proc)
+            stop(router)
     finally:
-        for proc in cluster.replicas.values():
-            stop(proc)
-        stop(router)
+        network.close()
 
 
 def test_a_retrained_version_reaches_the_other_replica(cluster: Cluster) -> None:
