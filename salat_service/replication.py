@@ -42,6 +42,7 @@ defined on each). A skill this replica does not have is ignored in announcements
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import queue
@@ -107,9 +108,9 @@ class Replicator:
         self.server_id = server_id
         self.timeout = float(timeout)
         self._state_dir = Path(library.data_dir) / _STATE
-        self._mine: dict[str, Announcement] = {}
+        self._mine: dict[str, Announcement | None] = {}
         self._importing: dict[str, tuple[int, str]] = {}  # skill → (version, sha256)
-        self._lock = threading.Lock()  # never held while calling the library
+        self._lock = threading.Lock()  # never held while waiting for the library's lock
         self._apply_lock = threading.Lock()  # one import at a time
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
@@ -262,11 +263,16 @@ class Replicator:
                 if skill not in self.library.names:
                     continue
                 self.apply(_check_announcement(unpack(payload), skill))
+            except SalatError as exc:
+                log.warning("announcement on %s not applied: %s", key, exc)
             except Exception:
                 log.exception("announcement on %s not applied", key)
 
     def catch_up(self) -> list[Announcement]:
         """Ask every replica for its current versions; apply the greatest per skill.
+
+        A skill whose file cannot be had (no replica sends it, a bad hash) keeps what it
+        has here; the failure is logged, the other skills still catch up.
 
         Returns:
             The announcements applied (skills where another replica was ahead).
@@ -282,8 +288,11 @@ class Replicator:
                     continue
                 if _rank(ann) > _rank(best):
                     best = ann
-            if best is not None and self.apply(best):
-                applied.append(best)
+            try:
+                if best is not None and self.apply(best):
+                    applied.append(best)
+            except SalatError as exc:
+                log.warning("catch-up of %s: %s", skill, exc)
         return applied
 
     def apply(self, ann: Announcement) -> bool:
@@ -294,6 +303,8 @@ class Replicator:
 
         Raises:
             WireError: No replica sent a file with the announced hash.
+            ModelFormatError: The file is not a model file.
+            ConfigError: The model does not fit this replica's skill.
         """
         skill = ann["skill"]
         with self._apply_lock:
@@ -334,7 +345,8 @@ class Replicator:
         """The file of a version with this hash, from whichever replica holds it."""
         for msg in self._ask_all(self.keys.model(skill, version)):
             data = msg.get("data")
-            if msg.get("sha256") == sha and isinstance(data, bytes):
+            # Checked here too, so that one damaged copy does not stop a good one.
+            if isinstance(data, bytes) and hashlib.sha256(data).hexdigest() == sha:
                 meta = msg.get("meta")
                 return data, dict(meta) if isinstance(meta, Mapping) else {}
         raise WireError(
