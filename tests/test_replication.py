@@ -211,9 +211,17 @@ def cluster(
 def test_a_retrained_version_reaches_the_other_replica(cluster: Cluster) -> None:
     before = cluster.current()
     assert {v for v, _ in before.values()} == {1}
-    with cluster.client(timeout=10) as ops:
+    announced: list[dict[str, Any]] = []
+    with (
+        cluster.client(timeout=10) as ops,
+        ops.session.declare_subscriber(
+            KEYS.models(SKILL), lambda s: announced.append(unpack(s.payload.to_bytes()))
+        ),
+    ):
+        time.sleep(0.3)  # the subscription reaches the router
         assert ops.request(KEYS.train(SKILL), pack({}))["status"] == "queued"
-    after = cluster.wait_for({"a", "b"}, lambda c: {v for v, _ in c.values()} == {2})
+        after = cluster.wait_for({"a", "b"}, lambda c: {v for v, _ in c.values()} == {2})
+        time.sleep(0.5)  # an import announced again (a loop) would arrive meanwhile
     assert len(set(after.values())) == 1  # the same version number and content everywhere
     ((_, sha),) = set(after.values())
     infos = cluster.ask_all(KEYS.info(SKILL))
@@ -225,6 +233,9 @@ def test_a_retrained_version_reaches_the_other_replica(cluster: Cluster) -> None
     assert len(trained) == len(imported) == 1
     assert imported[0]["model_meta"]["imported_from"] in {"a", "b"}
     assert imported[0]["model_meta"]["n_demos"] == trained[0]["model_meta"]["n_demos"] == 6
+    # Announced once, by the trainer; the importer did not announce it again.
+    assert [(m["version"], m["sha256"], m["epoch"]) for m in announced] == [(2, sha, 1)]
+    assert announced[0]["origin"] == imported[0]["model_meta"]["imported_from"]
 
 
 def test_a_replica_started_later_catches_up_without_training(cluster: Cluster) -> None:
