@@ -17,9 +17,18 @@ from ..errors import ConfigError
 from .docker import DOCKER_POLYGON, OBSTACLE_RADIUS, TUNNEL_BARS
 from .experiments import Experiment, get_experiment
 
-__all__ = ["draw_scene", "plot_attention", "plot_cases"]
+__all__ = ["draw_scene", "plot_attention", "plot_cases", "save_figure"]
 
 _OK, _FAIL = "#2ca02c", "#d62728"
+
+
+def save_figure(plt: Any, fig: Any, path: str | Path) -> Path:
+    """Write `fig` as a PNG at `path` (creating its folder) and release it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _pyplot() -> Any:
@@ -107,11 +116,7 @@ def plot_cases(
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(plt, fig, path)
 
 
 def plot_attention(
@@ -150,8 +155,4 @@ def plot_attention(
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(plt, fig, path)

@@ -36,7 +36,7 @@ from ..kinematics import load_robot
 from ..library import train_skill, training_demos
 from ..models import MODEL_KINDS, Progress, model_class
 from ..skills import ModelSpec, SkillSpec, default_skills_dir, load_skill
-from .plots import _FAIL, _OK, _placed, _pyplot
+from .plots import _FAIL, _OK, _placed, _pyplot, save_figure
 from .profile import (
     PLACEMENT,
     PROFILE_LENGTH,
@@ -373,8 +373,7 @@ def _finish(plt: Any, fig: Any, axes: list[Any], path: Path, bottom: float = 0.0
         ax.tick_params(labelsize=5)
         ax.set_title(f"query {i}", fontsize=7)
     fig.tight_layout(rect=(0.0, bottom, 1.0, 1.0))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(plt, fig, path)
 
 
 def _plot_cases(
