@@ -312,12 +312,16 @@ def train_spawned(
                     raise error_type(message)
                 elif kind == "done":
                     break
-            child.join(timeout=10)
+            # The file is complete once "done" is sent; a child at idle priority on a busy
+            # machine may take long to exit, so it is not waited for beyond a moment.
+            child.join(timeout=1.0)
             return load_model(path)
         finally:
             if child.is_alive():
                 child.terminate()
                 child.join(timeout=2)
+            if child.is_alive():
+                child.kill()
 
 
 def _lower_priority(pid: int | None, niceness: int) -> None:
