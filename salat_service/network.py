@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from collections.abc import Sequence
 
 import zenoh
 
 from .errors import ConfigError, choices
 
-__all__ = ["DEFAULT_ENDPOINT", "MODES", "session_config"]
+__all__ = ["DEFAULT_ENDPOINT", "MODES", "session_config", "wait_until_set"]
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("client", "peer", "router")
@@ -67,3 +68,14 @@ def session_config(
     except Exception as exc:
         raise ConfigError(f"invalid Zenoh setting ({exc})") from None
     return conf
+
+
+def wait_until_set(event: threading.Event, poll: float = 0.1) -> None:
+    """Block until `event` is set, waking every `poll` [s].
+
+    Python runs signal handlers in the main thread only, and a SIGTERM that the kernel
+    hands to one of Zenoh's threads does not wake a main thread blocked with no timeout:
+    the periodic wake lets the handler run (and set `event`) within `poll` seconds.
+    """
+    while not event.wait(poll):
+        pass

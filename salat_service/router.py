@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import zenoh
 
 from .errors import ConfigError
-from .network import DEFAULT_ENDPOINT, session_config
+from .network import DEFAULT_ENDPOINT, session_config, wait_until_set
 
 __all__ = [
     "RouterSummary",
@@ -227,5 +227,5 @@ def run(
         log.info("router %s %s", session.info.zid(), summary)
         if on_ready is not None:
             on_ready(session)
-        stop.wait()
+        wait_until_set(stop)
         log.info("router %s: stopping", session.info.zid())

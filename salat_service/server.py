@@ -36,6 +36,7 @@ from typing import Any
 import zenoh
 
 from .errors import ConfigError
+from .network import wait_until_set
 from .service import SkillService, to_wire_error
 from .wire import (
     ENCODING,
@@ -467,7 +468,7 @@ def serve(options: ServeOptions, stop: threading.Event) -> None:
                         f"connect {list(options.connect)}",
                         library.data_dir,
                     )
-                    stop.wait()
+                    wait_until_set(stop)
                     log.info("server %s: stopping", server.server_id)
                 finally:
                     library.close()  # a training process is terminated now
