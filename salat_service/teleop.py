@@ -11,7 +11,8 @@ Wire protocol v1, teleop part (messages are `wire.pack` maps; arrays as in `wire
     `{"status": "accepted", "demo_id", "summary"}` or `{"status": "discarded", "summary"}`;
     a refusal is `reply_err` `bad_request` with `refusal` (the check that failed) and
     `summary`. Re-sending `end` gives the same answer and stores nothing new.
-  - `abort`: answer `{"status": "aborted", "summary"}`; nothing is stored.
+  - `abort`: optional `last_seq`, as for `end`. Answer `{"status": "aborted", "summary"}`;
+    nothing is stored.
 - Samples on `<ns>/teleop/<skill>/<session>`: `{"seq", "t", "pose"[, "joints"]}`, `seq`
   from 0, `t` the station's monotonic capture time [s], `pose` `(D,)` and `joints` `(J,)`
   as lists or arrays. Publish reliable with congestion control BLOCK.
@@ -151,10 +152,14 @@ def _parse_end(msg: Mapping[str, Any]) -> _End:
     note = _optional(msg, "note", "a string", "")
     if len(note) > 2000:
         raise _bad("end: note is longer than 2000 characters")
+    return _End(keep, success, note, _parse_last_seq(msg, "end"))
+
+
+def _parse_last_seq(msg: Mapping[str, Any], op: str) -> int | None:
     last_seq = _optional(msg, "last_seq", "an integer", None)
     if last_seq is not None and not 0 <= last_seq < 2**63:
-        raise _bad(f"end: last_seq must be an integer >= 0, got {last_seq}")
-    return _End(keep, success, note, last_seq)
+        raise _bad(f"{op}: last_seq must be an integer >= 0, got {last_seq}")
+    return last_seq
 
 
 def _summary(outcome: Outcome) -> dict[str, Any]:
@@ -208,7 +213,7 @@ class TeleopService:
         self.dropped = 0  # samples refused by a full queue
         self.lost_at_start: list[SessionInfo] = []
         self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue(max_queue)
-        self._deferred: list[tuple[float, zenoh.Query, str, str, _End]] = []
+        self._deferred: list[tuple[float, zenoh.Query, str, str, int, Callable[[], None]]] = []
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self._entities: list[Any] = []
@@ -371,19 +376,24 @@ class TeleopService:
                 self._reply(query, self._begin(skill, session_id, msg, now))
             elif op == "end":
                 end = _parse_end(msg)
-                assembler = self.table.get(skill, session_id)
-                if (
-                    assembler is not None
-                    and end.last_seq is not None
-                    and assembler.max_seq < end.last_seq
-                ):
-                    # Samples published before the end may still be in the queue's wake.
-                    self._deferred.append((now + self.end_grace, query, skill, session_id, end))
-                    return
-                self._answer_end(query, skill, session_id, end)
+                self._answer_when_complete(
+                    query,
+                    skill,
+                    session_id,
+                    end.last_seq,
+                    now,
+                    lambda: self._answer_end(query, skill, session_id, end),
+                )
             elif op == "abort":
-                _check_fields(msg, "abort", ())
-                self._reply(query, self._abort(skill, session_id))
+                _check_fields(msg, "abort", ("last_seq",))
+                self._answer_when_complete(
+                    query,
+                    skill,
+                    session_id,
+                    _parse_last_seq(msg, "abort"),
+                    now,
+                    lambda: self._reply(query, self._abort(skill, session_id)),
+                )
             else:
                 raise _bad(f"op must be one of abort, begin, end; got {op!r:.40}")
         except WireError as exc:
@@ -391,16 +401,35 @@ class TeleopService:
         except InputError as exc:
             self._reply_err(query, _bad(str(exc)))
 
+    def _answer_when_complete(
+        self,
+        query: zenoh.Query,
+        skill: str,
+        session_id: str,
+        last_seq: int | None,
+        now: float,
+        answer: Callable[[], None],
+    ) -> None:
+        """Answer an `end`/`abort` once the samples up to `last_seq` are in, or at the grace."""
+        assembler = self.table.get(skill, session_id)
+        if assembler is not None and last_seq is not None and assembler.max_seq < last_seq:
+            # Samples published before the control query may still be in the queue's wake.
+            self._deferred.append(
+                (now + self.end_grace, query, skill, session_id, last_seq, answer)
+            )
+            return
+        answer()
+
     def _retry_deferred(self, now: float) -> None:
         due, waiting = [], []
         for item in self._deferred:
-            deadline, _, skill, session_id, end = item
+            deadline, _, skill, session_id, last_seq, _ = item
             assembler = self.table.get(skill, session_id)
-            ready = assembler is None or assembler.max_seq >= (end.last_seq or 0)
+            ready = assembler is None or assembler.max_seq >= last_seq
             (due if ready or now >= deadline else waiting).append(item)
         self._deferred = waiting
-        for _, query, skill, session_id, end in due:
-            self._answer_end(query, skill, session_id, end)
+        for *_, answer in due:
+            answer()
 
     def _answer_end(self, query: zenoh.Query, skill: str, session_id: str, end: _End) -> None:
         """Finish a session and answer its `end`; every failure becomes `reply_err`."""
@@ -679,6 +708,13 @@ class Station:
             msg["last_seq"] = int(last_seq)
         return self._control(msg)
 
-    def abort(self) -> dict:
-        """Abort the session; nothing is stored."""
-        return self._control({"op": "abort"})
+    def abort(self, *, last_seq: int | None = None) -> dict:
+        """Abort the session; nothing is stored.
+
+        Args:
+            last_seq: The last sequence number sent, so the summary counts every sample.
+        """
+        msg: dict[str, Any] = {"op": "abort"}
+        if last_seq is not None:
+            msg["last_seq"] = int(last_seq)
+        return self._control(msg)

@@ -202,7 +202,7 @@ def replay(
         return result
     try:
         if faults.abort_at is not None:
-            result.answer = station.abort()
+            result.answer = station.abort(last_seq=stop_at - 1 if stop_at else None)
         else:
             result.answer = station.end(keep, last_seq=n - 1)
         result.status = str(result.answer.get("status", ""))
