@@ -346,6 +346,9 @@ def _lower_priority(pid: int | None, niceness: int) -> None:
 
 def _train_child(spec: SkillSpec, demos: list[Demonstration], path: str, events: Any) -> None:
     """Body of the `train_spawned` child process."""
+    # Out of the terminal's process group: a Ctrl-C (or `timeout`) meant for the server must
+    # not kill its training child first; the server's stop terminates it itself.
+    os.setpgrp()
     try:
         model = train_skill(
             spec,
