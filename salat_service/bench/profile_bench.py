@@ -47,7 +47,7 @@ from .profile import (
     profile_mode,
     sample_test_queries,
 )
-from .runner import _mean_std, _pm
+from .runner import _mean_std, _pm, write_results
 
 __all__ = [
     "CONDITIONS",
@@ -542,10 +542,4 @@ def write_profile_report(
         "Plots: `<method>/seed<k>/cases.png` (mean trajectories, top view) and, for models "
         "that sample, `<method>/seed<k>/samples.png` (samples coloured by exit end).",
     ]
-    (out / "results.md").write_text("\n".join(md) + "\n")
-    payload = {
-        "command": command,
-        "runs": [dataclasses.asdict(r) for r in results],
-        "summary": [dataclasses.asdict(s) for s in summaries],
-    }
-    (out / "results.json").write_text(json.dumps(payload, indent=1, allow_nan=False) + "\n")
+    write_results(out, md, command, results, summaries)

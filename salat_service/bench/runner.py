@@ -474,6 +474,13 @@ def write_report(
     if notes:
         md += ["", "Test queries that no trajectory can pass (the obstacle covers an opening):"]
         md += notes
+    write_results(out, md, command, results, summaries)
+
+
+def write_results(
+    out: Path, md: list[str], command: str | None, results: list[Any], summaries: list[Any]
+) -> None:
+    """Write `results.md` (the lines `md`) and `results.json` (runs and summaries) to `out`."""
     (out / "results.md").write_text("\n".join(md) + "\n")
     payload = {
         "command": command,
