@@ -301,6 +301,17 @@ class TaskSpec:
             start += w
         return out
 
+    def join_rows(self, params: Mapping[str, Any]) -> np.ndarray:
+        """Concatenate per-frame parameters into query rows: the inverse of `split_row`.
+
+        Args:
+            params: Frame name → `(N, layout width)` parameters.
+
+        Returns:
+            `(N, width)` query rows, the frames' parameters in frame order.
+        """
+        return np.concatenate([np.atleast_2d(params[f.name]) for f in self.frames], axis=1)
+
     def _field_names(self) -> list[str]:
         return [f"{f.name}.{p}" for f in self.frames for p in LAYOUTS[f.layout].fields]
 

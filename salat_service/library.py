@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from . import errors as errors_module
+from .checkers import resolve_checker, success_rate
 from .demos import Demonstration, stack_demos
 from .errors import (
     ConfigError,
@@ -220,7 +221,8 @@ def train_skill(
     """Fit a new model of the skill's kind on demonstrations.
 
     A plain function of its arguments (no library, no threads), so that a spawned process
-    can run it and hand back the saved file.
+    can run it and hand back the saved file. A skill with a checker rates the model's
+    training runs by it (`restarts` of SALaT and SALiT) on the demonstrations' queries.
 
     Args:
         spec: The skill.
@@ -243,7 +245,10 @@ def train_skill(
     trajectories, params = stack_demos(demos, spec.n_steps)
     A, b = spec.task.frames_from_params(params)
     model = make_model(spec.model.kind, spec.model.config())
-    return model.fit(trajectories, A, b, progress=progress)
+    score = None
+    if spec.check is not None:
+        score = success_rate(resolve_checker(spec.check), spec.task.join_rows(params))
+    return model.fit(trajectories, A, b, progress=progress, score=score)
 
 
 def train_spawned(

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from .checkers import Checker, resolve_checker
 from .demos import Demonstration, stack_demos
 from .errors import InputError
 from .library import (
@@ -102,7 +103,7 @@ def evaluate(
     spec: SkillSpec,
     model: SkillModel,
     demos: Sequence[Demonstration],
-    checker: Any = None,
+    checker: Checker | None = None,
 ) -> dict[str, Any]:
     """Score a model on demonstrations it should reproduce.
 
@@ -110,7 +111,7 @@ def evaluate(
         spec: The skill.
         model: A fitted model of the skill.
         demos: Held-out demonstrations (resampled to `spec.n_steps`).
-        checker: The skill's `service.Checker`, if it has one.
+        checker: The skill's checker (`checkers.resolve_checker`), if it has one.
 
     Returns:
         `{"n", "error"}`: the number of demonstrations and the mean point distance between
@@ -133,7 +134,7 @@ def judge(
     candidate: SkillModel,
     current: ModelVersion | None,
     held_out: Sequence[Demonstration],
-    checker: Any = None,
+    checker: Checker | None = None,
 ) -> tuple[bool, dict[str, Any]]:
     """Whether a retrained candidate may replace the current version.
 
@@ -340,8 +341,6 @@ class Retrainer:
         Returns:
             The new version (not current when it was kept aside).
         """
-        from .service import resolve_checker
-
         spec = self.library.spec(name)
         source, described = self._source_demos(spec)
         summaries = self.store.list(name)

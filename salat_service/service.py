@@ -19,55 +19,22 @@ import logging
 import threading
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
+from .checkers import Checker, resolve_checker
 from .errors import ConfigError, InputError, SalatError, choices
 from .frames import LAYOUTS
 from .library import ModelVersion, NotTrainedError, SkillLibrary, UnknownSkillError
 from .models import SkillModel
-from .skills import CheckSpec, SkillSpec
+from .skills import SkillSpec
 from .wire import ErrorCode, GenerateReply, GenerateRequest, RobotTrajectory, WireError
 
-__all__ = ["Checker", "RobotPool", "SkillService", "resolve_checker", "to_wire_error"]
+__all__ = ["RobotPool", "SkillService", "to_wire_error"]
 
 log = logging.getLogger(__name__)
-
-# A checker scores S trajectories `(S, T, D)` against their query rows `(S, width)`.
-Checker = Callable[[np.ndarray, np.ndarray], np.ndarray]
-
-
-def resolve_checker(check: CheckSpec) -> Checker:
-    """The function behind a skill's `[check]` table.
-
-    Raises:
-        ConfigError: Unknown checker or experiment; the message lists the valid ones.
-    """
-    family, _, experiment = check.kind.partition(":")
-    if family == "docker":
-        from .bench import check as docker_check
-        from .bench import get_experiment
-        from .bench.docker import CRITERIA
-
-        exp = get_experiment(experiment)
-        if check.criterion not in CRITERIA:
-            raise ConfigError(
-                f"check.criterion {check.criterion!r} unknown; valid: {choices(CRITERIA)}"
-            )
-
-        def run(trajectories: np.ndarray, rows: np.ndarray) -> np.ndarray:
-            return docker_check(exp, trajectories, rows, check.criterion)
-
-        return run
-    if family == "profile" and experiment == "profile_transfer":
-        from .bench.profile import check_profile
-
-        return lambda trajectories, rows: check_profile(trajectories, rows)["success"]
-    raise ConfigError(
-        f"unknown checker {check.kind!r}; valid: docker:<experiment>, profile:profile_transfer"
-    )
 
 
 def to_wire_error(exc: BaseException) -> WireError:

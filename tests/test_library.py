@@ -7,6 +7,7 @@ import pytest
 from service_helpers import line_demos, line_spec
 
 from salat_service.bench import default_data_root
+from salat_service.checkers import resolve_checker
 from salat_service.errors import ConfigError, DatasetError, InputError
 from salat_service.library import (
     NotTrainedError,
@@ -206,6 +207,21 @@ def test_synthetic_source_uses_the_experiments_demonstrator() -> None:
     assert source == "synthetic docker: 3 demonstrations (seed 4)"
     assert [d.trajectory.shape for d in demos] == [(30, 2)] * 3
     assert demos[0].meta.source == "synthetic" and set(demos[0].params) == {"start", "goal"}
+
+
+def test_a_skills_checker_rates_the_training_runs() -> None:
+    docker = load_skills()["docker"].to_dict()
+    docker["training"] = {"source": "synthetic:docker", "n_demos": 4, "seed": 1}
+    fast = {"flow_epochs": 20, "attention_epochs": 20, "flow_hidden": 8, "restarts": 2}
+    docker["model"] = {"kind": "salat", "settings": fast}
+    spec = SkillSpec.from_dict(docker)
+    demos, _ = training_demos(spec)
+    model = train_skill(spec, demos)
+    rows = np.array([np.concatenate([d.params["start"], d.params["goal"]]) for d in demos])
+    A, b = spec.task.frames_from_params(rows)
+    accepted = resolve_checker(spec.check)(model.generate(A, b).trajectories, rows)
+    assert model.restart_ in (0, 1)
+    assert model.train_score_ == pytest.approx(np.mean(accepted))
 
 
 def test_profile_transfer_trains_on_the_two_mode_demonstrator() -> None:

@@ -22,7 +22,13 @@ FAST_SETTINGS: dict[str, dict] = {
     "tpgmm": {},
     "alpha_tpgmm": {},
     "salit": {"attention_epochs": 200, "attention_hidden": 8},
-    "salat": {"flow_epochs": 80, "attention_epochs": 200, "flow_hidden": 8, "attention_hidden": 8},
+    "salat": {
+        "flow_epochs": 80,
+        "attention_epochs": 200,
+        "flow_hidden": 8,
+        "attention_hidden": 8,
+        "restarts": 1,
+    },
 }
 # Mean distance allowed between a training demonstration and the model's generation for
 # its own query [unit]; the scene spans about 15 units and the demos about 0.15 of wobble.

@@ -16,9 +16,15 @@ from conftest import SyntheticTask, draw_queries, make_task
 from salat_service.errors import ConfigError, InputError, ModelFormatError
 from salat_service.frames import TaskSpec
 from salat_service.models import Progress, load_model, make_model
-from salat_service.models.salat import SALaT, SALaTConfig, SALiT
+from salat_service.models.salat import SALaT, SALaTConfig, SALiT, restart_seed
 
-FAST = {"flow_epochs": 80, "attention_epochs": 200, "flow_hidden": 8, "attention_hidden": 8}
+FAST = {
+    "flow_epochs": 80,
+    "attention_epochs": 200,
+    "flow_hidden": 8,
+    "attention_hidden": 8,
+    "restarts": 1,
+}
 FAST_SALIT = {"attention_epochs": 200, "attention_hidden": 8}
 INPUTS = ["means", "geometry", "means+geometry"]
 
@@ -116,7 +122,8 @@ def test_fit_is_deterministic_for_a_seed(synthetic_task: SyntheticTask) -> None:
 def test_progress_events(synthetic_task: SyntheticTask) -> None:
     t = synthetic_task
     events: list[Progress] = []
-    SALaT(flow_epochs=30, attention_epochs=40).fit(t.trajectories, t.A, t.b, progress=events.append)
+    model = SALaT(flow_epochs=30, attention_epochs=40, restarts=1)
+    model.fit(t.trajectories, t.A, t.b, progress=events.append)
     stages = [e.stage for e in events]
     assert stages.index("attention") > stages.index("flow")  # flows first
     assert set(stages) == {"flow", "attention"}
@@ -124,6 +131,49 @@ def test_progress_events(synthetic_task: SyntheticTask) -> None:
     assert [e.step for e in flow] == sorted(e.step for e in flow)
     assert all(e.total == 30 and np.isfinite(e.loss) for e in flow)
     assert events[-1].stage == "attention" and events[-1].step <= 40
+
+
+def test_restarts_keep_the_run_nearest_the_demonstrations(synthetic_task: SyntheticTask) -> None:
+    t = synthetic_task
+    settings = {**FAST, "flow_epochs": 20, "attention_epochs": 20}
+    # Restart r of seed 5 is the single run of seed restart_seed(5, r).
+    runs = [
+        SALaT(**settings, seed=restart_seed(5, r)).fit(t.trajectories, t.A, t.b) for r in (0, 1, 2)
+    ]
+    errors = [m.train_error_ for m in runs]
+    assert len(set(errors)) == 3
+    events: list[Progress] = []
+    best = SALaT(**{**settings, "restarts": 3}, seed=5)
+    best.fit(t.trajectories, t.A, t.b, progress=events.append)
+    assert best.restart_ == int(np.argmin(errors))
+    assert best.train_error_ == pytest.approx(min(errors))
+    np.testing.assert_array_equal(
+        best.generate(t.A, t.b).trajectories, runs[best.restart_].generate(t.A, t.b).trajectories
+    )
+    stages = list(dict.fromkeys(e.stage for e in events))
+    assert stages == [f"{s}[{r}/3]" for r in (1, 2, 3) for s in ("flow", "attention")]
+
+
+def test_a_score_ranks_the_restarts_before_the_error(synthetic_task: SyntheticTask) -> None:
+    t = synthetic_task
+    settings = {**FAST, "flow_epochs": 20, "attention_epochs": 20, "restarts": 3}
+    plain = SALaT(**settings, seed=5).fit(t.trajectories, t.A, t.b)
+
+    def far(trajectories: np.ndarray) -> float:  # prefers the run furthest from the demos
+        return float(np.linalg.norm(trajectories - t.trajectories, axis=-1).mean())
+
+    rated = SALaT(**settings, seed=5).fit(t.trajectories, t.A, t.b, score=far)
+    assert plain.train_score_ is None
+    assert rated.restart_ != plain.restart_
+    assert rated.train_score_ == pytest.approx(rated.train_error_)
+    assert rated.train_error_ > plain.train_error_
+    with pytest.raises(InputError, match="training score must be a finite number"):
+        SALaT(**settings, seed=5).fit(t.trajectories, t.A, t.b, score=lambda _: float("nan"))
+
+
+def test_restart_seeds_never_repeat_across_seeds() -> None:
+    assert restart_seed(4, 0) == 4
+    assert len({restart_seed(s, r) for s in range(5) for r in range(4)}) == 20
 
 
 def test_salit_uses_the_mean_local_trajectories(synthetic_task: SyntheticTask) -> None:
@@ -207,6 +257,7 @@ def test_query_with_wrong_number_of_frames(salat: SALaT, synthetic_task: Synthet
         ("flow_lr", -1.0, "positive number"),
         ("smoothness_weight", float("nan"), "non-negative"),
         ("seed", -3, "non-negative integer"),
+        ("restarts", 0, "positive integer"),
     ],
 )
 def test_bad_config_lists_the_valid_choices(field: str, value: object, message: str) -> None:

@@ -425,7 +425,7 @@ def test_sigterm_during_training_exits_cleanly(tmp_path: Path) -> None:
                 if err.details["progress"]["step"] > 0:
                     break
                 time.sleep(0.1)
-            assert err.details["progress"]["stage"] == "flow"
+            assert err.details["progress"]["stage"] == "flow[1/3]"  # the first of 3 runs
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10) == 0
     finally:

@@ -9,9 +9,10 @@ import pytest
 from service_helpers import line_demos, line_spec
 
 from salat_service import bench
+from salat_service.checkers import resolve_checker
 from salat_service.demos import resample
 from salat_service.library import SkillLibrary, train_skill, training_demos
-from salat_service.service import SkillService, resolve_checker
+from salat_service.service import SkillService
 from salat_service.skills import CheckSpec, SkillSpec, load_skills
 from salat_service.wire import ErrorCode, GenerateRequest, WireError
 
@@ -23,7 +24,13 @@ def tiny_salat_docker() -> SkillSpec:
     data = load_skills()["docker"].to_dict()
     data["model"] = {
         "kind": "salat",
-        "settings": {"flow_epochs": 15, "attention_epochs": 15, "flow_hidden": 8, "seed": 0},
+        "settings": {
+            "flow_epochs": 15,
+            "attention_epochs": 15,
+            "flow_hidden": 8,
+            "restarts": 1,
+            "seed": 0,
+        },
     }
     data["training"] = {"source": "synthetic:docker", "n_demos": 6, "seed": 2}
     return SkillSpec.from_dict(data)

@@ -5,11 +5,13 @@
 
 For every (experiment, method, seed): the model (`make_model(method, seed=seed)` where its
 config has a seed) is trained on the experiment's training demonstrations (the paper's
-human data when present, else the synthetic demonstrator on training-range queries), then
-generates the mean trajectory for each test query (a seeded draw from the test ranges, or
-a file); both criteria score them. With `best_of = N`, models that can sample also draw N
-trajectories per query and keep the one the strict criterion prefers: that figure is
-reported beside the mean-trajectory one, never instead of it.
+human data when present, else the synthetic demonstrator on training-range queries), with
+the strict checker on the training queries as its `score` (which of its training runs to
+keep, for models with restarts), then generates the mean trajectory for each test query
+(a seeded draw from the test ranges, or a file); both criteria score them. The strict
+success on the training queries themselves is reported too. With `best_of = N`, models
+that can sample also draw N trajectories per query and keep the one the strict criterion
+prefers: that figure is reported beside the mean-trajectory one, never instead of it.
 """
 
 from __future__ import annotations
@@ -26,9 +28,11 @@ from typing import Any
 
 import numpy as np
 
+from ..checkers import resolve_checker, success_rate
 from ..demos import Demonstration, stack_demos
 from ..errors import ConfigError, DatasetError, InputError, choices
 from ..models import MODEL_KINDS, SkillModel, make_model, model_class
+from ..skills import CheckSpec
 from .dataset import QUERIES_FILE, default_data_root, load_demo_folder, load_paper_dataset
 from .dataset import load_queries as load_query_file
 from .docker import blocked_openings, check_details
@@ -132,6 +136,8 @@ class Result:
         best_paper: Best-of-N success rate, paper criterion (`None`: not run or the
             model cannot sample).
         best_strict: Best-of-N success rate, strict criterion.
+        train_strict: Success rate of the mean trajectories on the training queries,
+            strict criterion: how well the model reproduces what it was shown.
         train_s: Training time [s].
         latency_one_ms: Median generation time for one query [ms].
         latency_batch_ms: Median generation time for a batch of `LATENCY_BATCH` [ms].
@@ -148,6 +154,7 @@ class Result:
     strict: float
     best_paper: float | None
     best_strict: float | None
+    train_strict: float
     train_s: float
     latency_one_ms: float
     latency_batch_ms: float
@@ -165,6 +172,7 @@ class Summary:
     strict: tuple[float, float]
     best_paper: tuple[float, float] | None
     best_strict: tuple[float, float] | None
+    train_strict: tuple[float, float]
     train_s: float
     latency_one_ms: float
     latency_batch_ms: float
@@ -255,9 +263,13 @@ def _run_one(
     traj, params = stack_demos(demos, exp.n_steps)
     A, b = exp.task.frames_from_params(params)
     model = _make(method, seed, cfg.model_overrides.get(method, {}))
+    score = success_rate(
+        resolve_checker(CheckSpec(f"docker:{exp.name}")), exp.task.join_rows(params)
+    )
     t0 = time.perf_counter()
-    model.fit(traj, A, b)
+    model.fit(traj, A, b, score=score)
     train_s = time.perf_counter() - t0
+    train_strict = score(model.generate(A, b, n_steps=exp.n_steps).trajectories)
 
     if cfg.test_queries is not None:
         queries = load_query_file(cfg.test_queries, exp)
@@ -297,6 +309,7 @@ def _run_one(
         strict=_rate(details["strict"]),
         best_paper=None if best is None else _rate(best[2]["paper"]),
         best_strict=None if best is None else _rate(best[2]["strict"]),
+        train_strict=train_strict,
         train_s=train_s,
         latency_one_ms=one,
         latency_batch_ms=batch,
@@ -411,6 +424,7 @@ def summarize(results: Sequence[Result]) -> list[Summary]:
                 strict=_mean_std([r.strict for r in rs]),
                 best_paper=_mean_std([r.best_paper for r in rs]) if has_best else None,
                 best_strict=_mean_std([r.best_strict for r in rs]) if has_best else None,
+                train_strict=_mean_std([r.train_strict for r in rs]),
                 train_s=float(np.mean([r.train_s for r in rs])),
                 latency_one_ms=float(np.median([r.latency_one_ms for r in rs])),
                 latency_batch_ms=float(np.median([r.latency_batch_ms for r in rs])),
@@ -433,6 +447,7 @@ def format_table(summaries: Sequence[Summary], best_of: int = 0) -> str:
         "paper",
         "strict",
         best,
+        "training queries (strict)",
         "train [s]",
         "1 query [ms]",
         f"{LATENCY_BATCH} queries [ms]",
@@ -447,6 +462,7 @@ def format_table(summaries: Sequence[Summary], best_of: int = 0) -> str:
             _pm(s.paper),
             _pm(s.strict),
             both,
+            _pm(s.train_strict),
             f"{s.train_s:.1f}",
             f"{s.latency_one_ms:.2f}",
             f"{s.latency_batch_ms:.1f}",

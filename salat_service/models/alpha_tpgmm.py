@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
-from .base import Progress, ProgressCallback
+from .base import Progress, ProgressCallback, Score
 from .tpgmm import TPGMM, TPGMMConfig
 
 __all__ = ["AlphaTPGMM", "AlphaTPGMMConfig", "frame_weights", "variance_weights"]
@@ -123,8 +123,9 @@ class AlphaTPGMM(TPGMM):
         A: np.ndarray,
         b: np.ndarray,
         progress: ProgressCallback,
+        score: Score | None,
     ) -> None:
-        super()._fit(trajectories, local, A, b, progress)
+        super()._fit(trajectories, local, A, b, progress, score)
         cfg = self.config
         self.gamma_cost_ = []
         if cfg.gamma is not None:

@@ -60,6 +60,7 @@ class Progress:
 
 
 ProgressCallback = Callable[[Progress], None]
+Score = Callable[[np.ndarray], float]
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,7 @@ class SkillModel(ABC):
         b: Any,
         *,
         progress: ProgressCallback | None = None,
+        score: Score | None = None,
     ) -> M:
         """Learn from demonstrations.
 
@@ -135,6 +137,9 @@ class SkillModel(ABC):
             A: `(N, K, D, D)` frame rotations each demonstration was shown for.
             b: `(N, K, D)` frame origins [unit].
             progress: Called with `Progress` events during training.
+            score: Rates the mean trajectories `(N, T, D)` generated for the training
+                queries, higher is better (e.g. the fraction a skill's checker accepts).
+                Models that train several runs keep the best-rated one; others ignore it.
 
         Returns:
             `self`, fitted.
@@ -146,7 +151,7 @@ class SkillModel(ABC):
         if len(A) != len(x):
             raise InputError(f"{len(x)} demonstrations but frames for {len(A)}")
         self.n_frames_, self.dim_, self.n_steps_ = A.shape[1], x.shape[2], x.shape[1]
-        self._fit(x, to_local(x, A, b), A, b, progress or (lambda _: None))
+        self._fit(x, to_local(x, A, b), A, b, progress or (lambda _: None), score)
         return self
 
     def generate(self, A: Any, b: Any, *, n_steps: int | None = None) -> Generation:
@@ -243,6 +248,7 @@ class SkillModel(ABC):
         A: np.ndarray,
         b: np.ndarray,
         progress: ProgressCallback,
+        score: Score | None,
     ) -> None:
         """Learn; `trajectories (N, T, D)` global, `local (N, K, T, D)` per frame."""
 

@@ -38,7 +38,7 @@ from .attention import (
     mix,
     variance_weights,
 )
-from .base import Generation, Progress, ProgressCallback, SkillModel
+from .base import Generation, Progress, ProgressCallback, Score, SkillModel
 from .flows import RecurrentRealNVP
 from .prior import GPPrior
 
@@ -92,6 +92,12 @@ class SALiTConfig:
         threads: Torch threads used while training. One by default: these networks are
             so small that a second thread only adds synchronisation, and on a shared
             2-core machine two threads made a flow epoch 20× slower (535 ms vs 27 ms).
+        restarts: Training runs, each from its own seed (`restart_seed`). The model keeps
+            the run whose mean trajectories for the training queries rate best by the
+            `score` given to `fit` (a skill's checker), the one nearest the
+            demonstrations among equals or without a score: training data only. Runs
+            differ where training finds different local optima: the flows' mean latent
+            sometimes decodes away from every demonstration.
         seed: Seed of the weight initialisation.
     """
 
@@ -108,6 +114,7 @@ class SALiTConfig:
     tol: float = 1e-4
     dtype: str = "float32"
     threads: int = 1
+    restarts: int = 1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -116,7 +123,7 @@ class SALiTConfig:
             f"unknown attention_input {self.attention_input!r}; valid: {choices(ATTENTION_INPUTS)}",
         )
         _require(self.dtype in DTYPES, f"unknown dtype {self.dtype!r}; valid: {choices(DTYPES)}")
-        for name in ("attention_hidden", "attention_epochs", "patience", "threads"):
+        for name in ("attention_hidden", "attention_epochs", "patience", "threads", "restarts"):
             value = getattr(self, name)
             _require(
                 isinstance(value, int) and value >= 1,
@@ -183,6 +190,7 @@ class SALaTConfig(SALiTConfig):
     prior_noise: float = 0.1
     sample_source: str = "empirical"
     sample_scale: float = 1.0
+    restarts: int = 3
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -273,6 +281,27 @@ def _train(
     return value
 
 
+def restart_seed(seed: int, restart: int) -> int:
+    """The torch seed of training run `restart`: `seed` itself for the first run.
+
+    Later runs draw from `SeedSequence([seed, restart])`, so that the runs of one seed
+    never repeat those of another (seeds 0 and 1 with 3 restarts share no run).
+    """
+    if restart == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, restart]).generate_state(1)[0])
+
+
+def _tagged(progress: ProgressCallback, tag: str) -> ProgressCallback:
+    """`progress` with `tag` appended to every event's stage."""
+    return lambda e: progress(Progress(e.stage + tag, e.step, e.total, e.loss))
+
+
+def _mean_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean pointwise distance between `(N, T, D)` trajectory sets [unit]."""
+    return float(np.linalg.norm(a - b, axis=-1).mean())
+
+
 def _reproduction_weights(trajectories: np.ndarray, local: np.ndarray) -> np.ndarray:
     """Variance weights `(T,)` made unit-free: mean 1, over the demonstrations' spread².
 
@@ -297,7 +326,9 @@ class SALiT(SkillModel):
     """SALiT: attention over the frames' mean local trajectories.
 
     Learned state: `frame_trajectories_ (K, T, D)` [unit] each frame's local trajectory,
-    `means_features_ (T, F)` the attention's time features, the attention network.
+    `means_features_ (T, F)` the attention's time features, the attention network,
+    `restart_` the kept training run, `train_score_` its `score` (None without one) and
+    `train_error_` [unit] its mean distance to the demonstrations on their own queries.
     """
 
     kind: ClassVar[str] = "salit"
@@ -310,6 +341,9 @@ class SALiT(SkillModel):
         self.geometry_shift_: np.ndarray | None = None
         self.geometry_scale_: np.ndarray | None = None
         self.attention_: RecurrentAttention | None = None
+        self.restart_: int | None = None
+        self.train_score_: float | None = None
+        self.train_error_: float | None = None
         self._table: np.ndarray | None = None
 
     @property
@@ -324,49 +358,76 @@ class SALiT(SkillModel):
         A: np.ndarray,
         b: np.ndarray,
         progress: ProgressCallback,
+        score: Score | None,
     ) -> None:
         if self.dim_ not in _DIMS:
             raise InputError(
                 f"{self.kind} models take trajectories of dimension 2 or 3, got D = {self.dim_}"
             )
+        n = self.config.restarts
+        best: tuple[tuple[float, float], int, dict[str, np.ndarray]] | None = None
+        for restart in range(n):
+            tagged = progress if n == 1 else _tagged(progress, f"[{restart + 1}/{n}]")
+            with _torch_session(self.config.threads, restart_seed(self.config.seed, restart)):
+                self._fit_once(trajectories, local, A, b, tagged)
+            generated = self._generate(A, b).trajectories
+            rating = 0.0 if score is None else float(score(generated))
+            if not math.isfinite(rating):
+                raise InputError(f"the training score must be a finite number, got {rating}")
+            # The best rating wins, the smaller error among equals (or without a score).
+            key = (rating, -_mean_distance(generated, trajectories))
+            if best is None or key > best[0]:
+                best = (key, restart, {k: np.array(v) for k, v in self._arrays().items()})
+        (rating, error), self.restart_, arrays = best
+        self.train_score_ = None if score is None else rating
+        self.train_error_ = -error
+        if n > 1:
+            self._set_state(self._state(), arrays)
+
+    def _fit_once(
+        self,
+        trajectories: np.ndarray,
+        local: np.ndarray,
+        A: np.ndarray,
+        b: np.ndarray,
+        progress: ProgressCallback,
+    ) -> None:
+        """One training run from the current torch seed: frames' trajectories, attention."""
         cfg = self.config
-        with _torch_session(cfg.threads, cfg.seed):
-            frame_traj, means = self._frame_trajectories(local, progress)
-            self.frame_trajectories_ = frame_traj
-            self.means_features_ = _standardised(
-                means.transpose(1, 0, 2).reshape(self.n_steps_, -1)
-            )
-            per_frame = to_global(frame_traj[None], A, b)
-            if "geometry" in cfg.attention_input:
-                geo = geometry_features(per_frame, b).reshape(-1, self._n_geometry())
-                self.geometry_shift_ = geo.mean(axis=0)
-                self.geometry_scale_ = np.maximum(geo.std(axis=0), 1e-6)
-            self.attention_ = RecurrentAttention(
-                self._n_features(), self.n_frames_, cfg.attention_hidden
-            ).to(self._dtype)
-            feats = self._torch(self._features(per_frame, b))
-            frames_t, target = self._torch(per_frame), self._torch(trajectories)
-            weights = self._torch(_reproduction_weights(trajectories, local))
+        frame_traj, means = self._frame_trajectories(local, progress)
+        self.frame_trajectories_ = frame_traj
+        self.means_features_ = _standardised(means.transpose(1, 0, 2).reshape(self.n_steps_, -1))
+        per_frame = to_global(frame_traj[None], A, b)
+        if "geometry" in cfg.attention_input:
+            geo = geometry_features(per_frame, b).reshape(-1, self._n_geometry())
+            self.geometry_shift_ = geo.mean(axis=0)
+            self.geometry_scale_ = np.maximum(geo.std(axis=0), 1e-6)
+        self.attention_ = RecurrentAttention(
+            self._n_features(), self.n_frames_, cfg.attention_hidden
+        ).to(self._dtype)
+        feats = self._torch(self._features(per_frame, b))
+        frames_t, target = self._torch(per_frame), self._torch(trajectories)
+        weights = self._torch(_reproduction_weights(trajectories, local))
 
-            def loss() -> torch.Tensor:
-                c = attention_costs(self.attention_(feats), frames_t, target, weights)
-                return (
-                    cfg.reproduction_weight * c["reproduction"]
-                    + cfg.entropy_weight * c["entropy"]
-                    + cfg.diversity_weight * c["diversity"]
-                    + cfg.smoothness_weight * c["smoothness"]
-                )
-
-            _train(
-                list(self.attention_.parameters()),
-                loss,
-                epochs=cfg.attention_epochs,
-                lr=cfg.attention_lr,
-                patience=cfg.patience,
-                tol=cfg.tol,
-                stage="attention",
-                progress=progress,
+        def loss() -> torch.Tensor:
+            c = attention_costs(self.attention_(feats), frames_t, target, weights)
+            return (
+                cfg.reproduction_weight * c["reproduction"]
+                + cfg.entropy_weight * c["entropy"]
+                + cfg.diversity_weight * c["diversity"]
+                + cfg.smoothness_weight * c["smoothness"]
             )
+
+        _train(
+            list(self.attention_.parameters()),
+            loss,
+            epochs=cfg.attention_epochs,
+            lr=cfg.attention_lr,
+            patience=cfg.patience,
+            tol=cfg.tol,
+            stage="attention",
+            progress=progress,
+        )
         self._cache()
 
     def _frame_trajectories(
@@ -438,6 +499,13 @@ class SALiT(SkillModel):
         return Generation(mix(a, per_frame), a, per_frame)
 
     # ------------------------------------------------------------------ state
+    def _state(self) -> dict[str, Any]:
+        return {
+            "restart": self.restart_,
+            "train_score": self.train_score_,
+            "train_error": self.train_error_,
+        }
+
     def _arrays(self) -> dict[str, np.ndarray]:
         arrays = {
             "frame_trajectories": self.frame_trajectories_,
@@ -450,6 +518,10 @@ class SALiT(SkillModel):
         return arrays
 
     def _set_state(self, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        # Files written before restarts existed lack these; they are for reading only.
+        self.restart_ = state.get("restart")
+        self.train_score_ = state.get("train_score")
+        self.train_error_ = state.get("train_error")
         self.frame_trajectories_ = arrays["frame_trajectories"]
         self.means_features_ = arrays["means_features"]
         self.geometry_shift_ = arrays.get("geometry_shift")

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, InputError
-from .base import Generation, Progress, ProgressCallback, SkillModel
+from .base import Generation, Progress, ProgressCallback, Score, SkillModel
 from .gmm import TPGMMParams, fit_tp_gmm, frame_product, gmr
 
 __all__ = ["TPGMM", "TPGMMConfig"]
@@ -161,6 +161,7 @@ class TPGMM(SkillModel):
         A: np.ndarray,
         b: np.ndarray,
         progress: ProgressCallback,
+        score: Score | None,
     ) -> None:
         n, k, t_len, d = local.shape
         candidates = self._candidates(n, t_len)
