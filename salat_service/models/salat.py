@@ -15,7 +15,9 @@ Everything that does not depend on the query is computed once after `fit`/`load`
 mean generation is a few numpy operations.
 
 Training is full-batch Adam with a cosine learning-rate decay and early stopping on the
-loss; it is deterministic for a given `seed` and thread count.
+loss; it is deterministic for a given `seed` and thread count. With `restarts`, several
+runs are trained and the one whose mean trajectories for the training queries rate best
+(by the `score` given to `fit`, e.g. a skill's checker) is kept.
 """
 
 from __future__ import annotations
@@ -65,8 +67,10 @@ class SALiTConfig:
     cost, weights 10 (reproduction) and 1 (smoothness) were best on docker-obstacle among
     reproduction 10–3000 × smoothness 0.3–10 (smoothness 10 flattens the attention, success
     ≤ 0.2); sharpening 2 / 4 / 8 / 16 gave docker 0.52 / 0.54 / 0.54 / 0.56 and
-    docker-obstacle 0.48 / 0.53 / 0.55 / 0.54; the `"geometry"` inputs gave 0.48–0.50 on
-    docker-obstacle against 0.57–0.59 for `"means"`.
+    docker-obstacle 0.48 / 0.53 / 0.55 / 0.54 (one training run each), and with SALaT's
+    3 restarts 8 / 16 gave docker 0.58 / 0.60, docker-obstacle 0.49 / 0.50 and tunnel
+    0.10 / 0.13; the `"geometry"` inputs gave 0.48–0.50 on docker-obstacle against
+    0.57–0.59 for `"means"`.
 
     Attributes:
         attention_input: What the attention network reads at each step: `"means"` (the
@@ -109,7 +113,7 @@ class SALiTConfig:
     entropy_weight: float = 1.0
     diversity_weight: float = 10.0
     smoothness_weight: float = 1.0
-    sharpen: float = 8.0
+    sharpen: float = 16.0
     patience: int = 100
     tol: float = 1e-4
     dtype: str = "float32"
@@ -159,6 +163,13 @@ class SALaTConfig(SALiTConfig):
     kept: 5 gave 0.55 on docker-obstacle but 0.00 on the tunnel, 10 gave 0.00. Best of 16
     samples: the empirical latent spread at scale 1 beat scale 0.5 and the GP prior
     (docker 0.94 against 0.85 / 0.92, docker-obstacle 0.94 against 0.89 / 0.89).
+
+    Restarts: single runs differ a lot by seed. Over seeds 0–11, one docker-obstacle run
+    scored 0.00 on its test draw and 0.00 on its own training queries, the other 11
+    scored 0.47–0.65; on the tunnel 10 of 12 runs scored 0.00 on both and the other two
+    0.16 and 0.21. Three runs rated by the strict checker on the training queries gave
+    docker 0.58 ± 0.02 (one run: 0.54 ± 0.08), docker-obstacle 0.49 ± 0.01 and tunnel
+    0.10 ± 0.07 over seeds 0–2 (README).
 
     Attributes:
         flow_blocks: Coupling blocks per frame's flow (the paper: 1).
