@@ -212,6 +212,21 @@ def _synthetic_demos(spec: SkillSpec) -> list[Demonstration]:
     return synthesize(tr.dataset, queries, tr.seed, n_steps=spec.n_steps)
 
 
+def _check_fits(spec: SkillSpec, model: SkillModel, what: str) -> None:
+    """Refuse a model whose frames or dimension are not the skill's.
+
+    Args:
+        spec: The skill.
+        model: The fitted model.
+        what: How the message names the model's shape, e.g. `"got"`.
+    """
+    if model.dim_ != spec.dim or model.n_frames_ != len(spec.frames):
+        raise ConfigError(
+            f"skill {spec.name!r} needs a model of {len(spec.frames)} frames in {spec.dim}D, "
+            f"{what} {model.n_frames_} frames in {model.dim_}D"
+        )
+
+
 def train_skill(
     spec: SkillSpec,
     demos: Sequence[Demonstration],
@@ -557,11 +572,7 @@ class SkillLibrary:
             The new version.
         """
         spec = self.spec(name)
-        if model.dim_ != spec.dim or model.n_frames_ != len(spec.frames):
-            raise ConfigError(
-                f"skill {name!r} needs a model of {len(spec.frames)} frames in {spec.dim}D, "
-                f"got {model.n_frames_} frames in {model.dim_}D"
-            )
+        _check_fits(spec, model, "got")
         with self._lock:
             folder = self.skill_dir(name)
             folder.mkdir(parents=True, exist_ok=True)
@@ -633,12 +644,11 @@ class SkillLibrary:
             except Exception:
                 incoming.unlink()
                 raise
-            if model.dim_ != spec.dim or model.n_frames_ != len(spec.frames):
+            try:
+                _check_fits(spec, model, f"imported version {version} has")
+            except ConfigError:
                 incoming.unlink()
-                raise ConfigError(
-                    f"skill {name!r} needs a model of {len(spec.frames)} frames in {spec.dim}D; "
-                    f"imported version {version} has {model.n_frames_} frames in {model.dim_}D"
-                )
+                raise
             if path.is_file():
                 aside = f"{path.stem}.{_sha256(path)[:12]}.replaced"
                 os.replace(path, folder / f"{aside}{_MODEL_SUFFIX}")

@@ -167,9 +167,9 @@ class SALaTConfig(SALiTConfig):
     Restarts: single runs differ a lot by seed. Over seeds 0–11, one docker-obstacle run
     scored 0.00 on its test draw and 0.00 on its own training queries, the other 11
     scored 0.47–0.65; on the tunnel 10 of 12 runs scored 0.00 on both and the other two
-    0.16 and 0.21. Three runs rated by the strict checker on the training queries gave
-    docker 0.58 ± 0.02 (one run: 0.54 ± 0.08), docker-obstacle 0.49 ± 0.01 and tunnel
-    0.10 ± 0.07 over seeds 0–2 (README).
+    0.16 and 0.21 (sharpening 8). Three runs rated by the strict checker on the training
+    queries, with the default sharpening 16, gave docker 0.60 ± 0.03, docker-obstacle
+    0.50 ± 0.02 and tunnel 0.13 ± 0.09 over seeds 0–2 (README).
 
     Attributes:
         flow_blocks: Coupling blocks per frame's flow (the paper: 1).
@@ -376,7 +376,7 @@ class SALiT(SkillModel):
                 f"{self.kind} models take trajectories of dimension 2 or 3, got D = {self.dim_}"
             )
         n = self.config.restarts
-        best: tuple[tuple[float, float], int, dict[str, np.ndarray]] | None = None
+        best: tuple[float, float, int, dict[str, np.ndarray]] | None = None
         for restart in range(n):
             tagged = progress if n == 1 else _tagged(progress, f"[{restart + 1}/{n}]")
             with _torch_session(self.config.threads, restart_seed(self.config.seed, restart)):
@@ -385,13 +385,13 @@ class SALiT(SkillModel):
             rating = 0.0 if score is None else float(score(generated))
             if not math.isfinite(rating):
                 raise InputError(f"the training score must be a finite number, got {rating}")
-            # The best rating wins, the smaller error among equals (or without a score).
-            key = (rating, -_mean_distance(generated, trajectories))
-            if best is None or key > best[0]:
-                best = (key, restart, {k: np.array(v) for k, v in self._arrays().items()})
-        (rating, error), self.restart_, arrays = best
+            distance = _mean_distance(generated, trajectories)
+            # The best rating wins, the smaller distance among equals (or without a score).
+            if best is None or (rating, -distance) > (best[0], -best[1]):
+                arrays = {k: np.array(v) for k, v in self._arrays().items()}
+                best = (rating, distance, restart, arrays)
+        rating, self.train_error_, self.restart_, arrays = best
         self.train_score_ = None if score is None else rating
-        self.train_error_ = -error
         if n > 1:
             self._set_state(self._state(), arrays)
 
