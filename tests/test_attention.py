@@ -55,6 +55,15 @@ def test_sharpening_keeps_the_choice_and_lowers_entropy() -> None:
     assert (entropy(sharp) < entropy(soft)).all()
 
 
+def test_infinite_sharpening_is_one_hot_on_the_choice() -> None:
+    torch.manual_seed(2)
+    net = RecurrentAttention(3, 4)
+    x = torch.randn(2, 10, 3)
+    with torch.no_grad():
+        soft, hard = net(x), net(x, sharpen=math.inf)
+    np.testing.assert_array_equal(hard.numpy(), np.eye(4)[soft.argmax(-1).numpy()])
+
+
 def test_costs_of_known_attention() -> None:
     n_steps = 6
     frames = torch.stack([torch.zeros(n_steps, 2), torch.ones(n_steps, 2)])[None]  # (1, 2, T, 2)

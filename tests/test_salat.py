@@ -7,6 +7,8 @@ particular to these two kinds.
 
 from __future__ import annotations
 
+import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -258,6 +260,7 @@ def test_query_with_wrong_number_of_frames(salat: SALaT, synthetic_task: Synthet
         ("smoothness_weight", float("nan"), "non-negative"),
         ("seed", -3, "non-negative integer"),
         ("restarts", 0, "positive integer"),
+        ("generation_attention", "soft", "hard, sharpened"),
     ],
 )
 def test_bad_config_lists_the_valid_choices(field: str, value: object, message: str) -> None:
@@ -267,15 +270,45 @@ def test_bad_config_lists_the_valid_choices(field: str, value: object, message: 
         make_model("salat", **{field: value})
 
 
-def test_model_file_with_missing_arrays_is_refused(salat: SALaT, tmp_path: Path) -> None:
+def _rewritten(
+    model: SALaT,
+    path: Path,
+    config_edit: Callable[[dict], object] | None = None,
+    drop: str | None = None,
+) -> Path:
+    """`model` saved to `path`, then its config JSON edited or arrays `drop*` removed."""
     from safetensors import safe_open
     from safetensors.numpy import load_file, save_file
 
-    path = tmp_path / "model.safetensors"
-    salat.save(path)
+    model.save(path)
     with safe_open(str(path), framework="np") as f:
         meta = dict(f.metadata())
-    arrays = {k: v for k, v in load_file(str(path)).items() if not k.startswith("flow.blocks.0")}
+    if config_edit is not None:
+        config = json.loads(meta["config"])
+        config_edit(config)
+        meta["config"] = json.dumps(config)
+    arrays = {k: v for k, v in load_file(str(path)).items() if not (drop and k.startswith(drop))}
     save_file(arrays, str(path), metadata=meta)
+    return path
+
+
+def test_model_file_with_missing_arrays_is_refused(salat: SALaT, tmp_path: Path) -> None:
+    path = _rewritten(salat, tmp_path / "model.safetensors", drop="flow.blocks.0")
     with pytest.raises(ModelFormatError, match="inconsistent salat model file"):
         load_model(path)
+
+
+def test_hard_attention_follows_the_most_attended_frame(salat: SALaT, tmp_path: Path) -> None:
+    t = make_task(n_demos=3, seed=5)
+    assert salat.config.generation_attention == "hard"
+    hard = salat.generate(t.A, t.b)
+    # A file written before hard attention existed has no such field: it stays sharpened.
+    path = _rewritten(salat, tmp_path / "old.safetensors", lambda c: c.pop("generation_attention"))
+    old = load_model(path)
+    assert old.config.generation_attention == "sharpened"
+    soft = old.generate(t.A, t.b)
+    lead = soft.attention.argmax(-1)  # (B, T)
+    assert not np.array_equal(soft.attention, hard.attention)
+    np.testing.assert_array_equal(hard.attention, np.eye(salat.n_frames_)[lead])
+    followed = np.take_along_axis(hard.per_frame, lead[:, None, :, None], axis=1)[:, 0]
+    np.testing.assert_array_equal(hard.trajectories, followed)

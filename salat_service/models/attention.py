@@ -52,13 +52,17 @@ class RecurrentAttention(nn.Module):
         Args:
             features: `(B, T, F)` input sequences.
             sharpen: Inverse temperature β: weights ∝ a^β; 1 leaves them as trained,
-                larger values push each step towards its most attended frame.
+                larger values push each step towards its most attended frame, and
+                `math.inf` gives that frame all the weight (one-hot at every step).
 
         Returns:
             `(B, T, K)` weights, non-negative and summing to 1 over K at every step.
         """
         hidden, _ = self.gru(features)
-        return torch.softmax(sharpen * self.head(hidden), dim=-1)
+        logits = self.head(hidden)
+        if math.isinf(sharpen):
+            return nn.functional.one_hot(logits.argmax(-1), logits.shape[-1]).to(logits.dtype)
+        return torch.softmax(sharpen * logits, dim=-1)
 
 
 def mix(attention: Any, per_frame: Any) -> Any:

@@ -47,6 +47,7 @@ from .prior import GPPrior
 __all__ = ["SALaT", "SALaTConfig", "SALiT", "SALiTConfig"]
 
 ATTENTION_INPUTS = ("means", "geometry", "means+geometry")
+GENERATION_ATTENTIONS = ("hard", "sharpened")
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 SAMPLE_SOURCES = ("empirical", "prior")
 STANDARDISATIONS = ("global", "per_step")
@@ -87,7 +88,14 @@ class SALiTConfig:
         entropy_weight: Weight of the per-step attention entropy cost.
         diversity_weight: Weight of `log K − H(time-averaged attention)`.
         smoothness_weight: Weight of the attention smoothness cost.
-        sharpen: Inverse temperature applied to the attention at generation (1 = none).
+        sharpen: Inverse temperature applied to the attention at generation (1 = none)
+            when `generation_attention` is `"sharpened"`.
+        generation_attention: How the trained attention weighs the frames at generation:
+            `"hard"` (each step follows its most attended frame alone, the limit of
+            sharpening) or `"sharpened"` (weights ∝ a^sharpen). A frame far away from
+            the others keeps a pull of weight × distance under any finite sharpening,
+            and the docker slot and tunnel corridor are only 1.8 wide: hard attention
+            measured HARD_FIGURES.
         patience: Stop a training stage after this many epochs without a relative loss
             improvement of `tol`.
         tol: Relative loss improvement that counts as progress.
@@ -114,6 +122,7 @@ class SALiTConfig:
     diversity_weight: float = 10.0
     smoothness_weight: float = 1.0
     sharpen: float = 16.0
+    generation_attention: str = "hard"
     patience: int = 100
     tol: float = 1e-4
     dtype: str = "float32"
@@ -125,6 +134,11 @@ class SALiTConfig:
         _require(
             self.attention_input in ATTENTION_INPUTS,
             f"unknown attention_input {self.attention_input!r}; valid: {choices(ATTENTION_INPUTS)}",
+        )
+        _require(
+            self.generation_attention in GENERATION_ATTENTIONS,
+            f"unknown generation_attention {self.generation_attention!r}; "
+            f"valid: {choices(GENERATION_ATTENTIONS)}",
         )
         _require(self.dtype in DTYPES, f"unknown dtype {self.dtype!r}; valid: {choices(DTYPES)}")
         for name in ("attention_hidden", "attention_epochs", "patience", "threads", "restarts"):
@@ -361,6 +375,11 @@ class SALiT(SkillModel):
     def _dtype(self) -> torch.dtype:
         return DTYPES[self.config.dtype]
 
+    @property
+    def _sharpen(self) -> float:
+        """The inverse temperature of generation (`math.inf`: hard attention)."""
+        return math.inf if self.config.generation_attention == "hard" else self.config.sharpen
+
     # ------------------------------------------------------------------ training
     def _fit(
         self,
@@ -492,7 +511,7 @@ class SALiT(SkillModel):
         if self._table is not None:
             return np.broadcast_to(self._table, (len(per_frame), *self._table.shape)).copy()
         with torch.no_grad():
-            a = self.attention_(self._torch(self._features(per_frame, b)), self.config.sharpen)
+            a = self.attention_(self._torch(self._features(per_frame, b)), self._sharpen)
         return a.double().numpy()
 
     def _cache(self) -> None:
@@ -501,7 +520,7 @@ class SALiT(SkillModel):
         if self.config.attention_input == "means":
             with torch.no_grad():
                 feats = self._torch(self.means_features_[None])
-                self._table = self.attention_(feats, self.config.sharpen)[0].double().numpy()
+                self._table = self.attention_(feats, self._sharpen)[0].double().numpy()
 
     # ------------------------------------------------------------------ generation
     def _generate(self, A: np.ndarray, b: np.ndarray) -> Generation:
@@ -510,6 +529,14 @@ class SALiT(SkillModel):
         return Generation(mix(a, per_frame), a, per_frame)
 
     # ------------------------------------------------------------------ state
+    @classmethod
+    def _from_parts(
+        cls, config: dict, state: dict, arrays: dict[str, np.ndarray], path: Any
+    ) -> SALiT:
+        # Files written before hard attention existed generate as they did: sharpened.
+        config = {"generation_attention": "sharpened", **config}
+        return super()._from_parts(config, state, arrays, path)
+
     def _state(self) -> dict[str, Any]:
         return {
             "restart": self.restart_,
