@@ -92,10 +92,13 @@ class SALiTConfig:
             when `generation_attention` is `"sharpened"`.
         generation_attention: How the trained attention weighs the frames at generation:
             `"hard"` (each step follows its most attended frame alone, the limit of
-            sharpening) or `"sharpened"` (weights ∝ a^sharpen). A frame far away from
-            the others keeps a pull of weight × distance under any finite sharpening,
-            and the docker slot and tunnel corridor are only 1.8 wide: hard attention
-            measured HARD_FIGURES.
+            sharpening) or `"sharpened"` (weights ∝ a^sharpen). Under any finite
+            sharpening a frame whose point is far from the followed one still pulls by
+            its weight × that distance, and the docker slot and the tunnel corridor are
+            only 1.8 wide. The same trained SALaT models (seeds 0–2, each scored on test
+            seeds 0–2) gave with sharpening 16 / hard: tunnel 0.22 / 0.32, 0.00 / 0.00
+            and 0.19 / 0.35 (the collisions with the start docker and the tunnel's bars
+            fell), docker-obstacle 0.50 / 0.50 and docker 0.58 / 0.57 on average.
         patience: Stop a training stage after this many epochs without a relative loss
             improvement of `tol`.
         tol: Relative loss improvement that counts as progress.
