@@ -98,7 +98,9 @@ class SALiTConfig:
             only 1.8 wide. The same trained SALaT models (seeds 0–2, each scored on test
             seeds 0–2) gave with sharpening 16 / hard: tunnel 0.22 / 0.32, 0.00 / 0.00
             and 0.19 / 0.35 (the collisions with the start docker and the tunnel's bars
-            fell), docker-obstacle 0.50 / 0.50 and docker 0.58 / 0.57 on average.
+            fell), docker-obstacle 0.50 / 0.50 and docker 0.58 / 0.57 on average. The
+            profile_transfer skill keeps `"sharpened"`: hard gave it 0.03 mean-trajectory
+            success against 0.09 (`salat bench profile`).
         patience: Stop a training stage after this many epochs without a relative loss
             improvement of `tol`.
         tol: Relative loss improvement that counts as progress.
