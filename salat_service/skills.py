@@ -263,6 +263,16 @@ class SkillSpec:
         """Frame names in model order."""
         return tuple(f.name for f in self.frames)
 
+    def trained_as(self, kind: str, settings: Mapping[str, Any] | None = None) -> SkillSpec:
+        """This skill with a model of `kind`: its own settings where that is its kind.
+
+        Args:
+            kind: A model kind.
+            settings: Settings laid over those (e.g. a run's seed).
+        """
+        own = dict(self.model.settings) if kind == self.model.kind else {}
+        return dataclasses.replace(self, model=ModelSpec(kind, {**own, **(settings or {})}))
+
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str = "<define>") -> SkillSpec:
         """Build and validate a spec from the content of a `skill.toml`.

@@ -58,6 +58,18 @@ def test_shipped_model_settings_are_valid_for_their_kind(name: str) -> None:
         assert getattr(config, key) == value
 
 
+def test_trained_as_keeps_the_settings_of_its_own_kind_only() -> None:
+    spec = SHIPPED["profile_transfer"]  # a salat skill with its own settings
+    assert spec.trained_as("salat").model == spec.model
+    assert spec.trained_as("salat", {"seed": 4}).model.settings == {
+        **spec.model.settings,
+        "seed": 4,
+    }
+    other = spec.trained_as("tpgmm")
+    assert other.model.kind == "tpgmm" and other.model.settings == {}
+    assert other.frames == spec.frames and other.check == spec.check
+
+
 def test_dict_round_trip() -> None:
     spec = SkillSpec.from_dict(MINIMAL)
     assert spec.frame_names == ("board", "sponge") and spec.check is None

@@ -18,7 +18,6 @@ instead of it.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -34,8 +33,8 @@ from ..errors import ConfigError, InputError, choices
 from ..frames import LAYOUTS
 from ..kinematics import load_robot
 from ..library import train_skill, training_demos
-from ..models import MODEL_KINDS, Progress, model_class
-from ..skills import ModelSpec, SkillSpec, default_skills_dir, load_skill
+from ..models import MODEL_KINDS, Progress, seed_setting
+from ..skills import SkillSpec, default_skills_dir, load_skill
 from .plots import _FAIL, _OK, _placed, _pyplot, save_figure
 from .profile import (
     PLACEMENT,
@@ -210,11 +209,7 @@ def _modes(mode: np.ndarray) -> dict[str, float]:
 
 def _spec_for(spec: SkillSpec, method: str, seed: int, overrides: Mapping[str, Any]) -> SkillSpec:
     """The skill trained as `method`: the spec's settings where it is its own kind, the seed."""
-    settings = dict(spec.model.settings) if method == spec.model.kind else {}
-    if "seed" in {f.name for f in dataclasses.fields(model_class(method).config_class)}:
-        settings["seed"] = seed
-    settings.update(overrides)
-    return dataclasses.replace(spec, model=ModelSpec(method, settings))
+    return spec.trained_as(method, {**seed_setting(method, seed), **overrides})
 
 
 def _score(

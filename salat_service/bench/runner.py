@@ -31,7 +31,7 @@ import numpy as np
 from ..checkers import resolve_checker, success_rate
 from ..demos import Demonstration, stack_demos
 from ..errors import ConfigError, DatasetError, InputError, choices
-from ..models import MODEL_KINDS, SkillModel, make_model, model_class
+from ..models import MODEL_KINDS, SkillModel, make_model, seed_setting
 from ..skills import CheckSpec
 from .dataset import QUERIES_FILE, default_data_root, load_demo_folder, load_paper_dataset
 from .dataset import load_queries as load_query_file
@@ -233,9 +233,7 @@ def _training_data(exp: Experiment, cfg: BenchConfig) -> tuple[list[Demonstratio
 
 def _make(method: str, seed: int, overrides: Mapping[str, Any]) -> SkillModel:
     """A new model; the seed goes to its config where the config has one."""
-    fields = {f.name for f in dataclasses.fields(model_class(method).config_class)}
-    extra = {"seed": seed} if "seed" in fields else {}
-    return make_model(method, **extra, **dict(overrides))
+    return make_model(method, **seed_setting(method, seed), **dict(overrides))
 
 
 def _median_ms(fn: Callable[[], Any], repeats: int) -> float:

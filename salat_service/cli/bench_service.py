@@ -142,11 +142,7 @@ def _prepare(
             notes.append(f"{name}: {mv.model.kind} v{mv.version} from {data_dir}")
             continue
         log(f"training {name} ({kind}) for the bench ...")
-        spec = shipped[name]
-        # The skill's own settings where it is of this kind (e.g. its attention mode).
-        settings = dict(spec.model.settings) if spec.model.kind == kind else {}
-        model = {"kind": kind, "settings": settings}
-        spec = type(spec).from_dict({**spec.to_dict(), "model": model})
+        spec = shipped[name].trained_as(kind)
         mv = library.add_version(name, train_skill(spec, training_demos(spec)[0]))
         notes.append(f"{name}: {kind} trained for the bench")
     return library, notes

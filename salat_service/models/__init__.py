@@ -1,7 +1,7 @@
 """Skill models: the `SkillModel` contract and its kinds (TP-GMM, αTP-GMM, SALiT, SALaT)."""
 
 from .base import FORMAT_VERSION, Generation, Progress, SkillModel
-from .registry import MODEL_KINDS, load_model, make_model, model_class
+from .registry import MODEL_KINDS, load_model, make_model, model_class, seed_setting
 
 __all__ = [
     "FORMAT_VERSION",
@@ -12,4 +12,5 @@ __all__ = [
     "load_model",
     "make_model",
     "model_class",
+    "seed_setting",
 ]

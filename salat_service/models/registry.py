@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import os
 from typing import Any
@@ -9,7 +10,7 @@ from typing import Any
 from ..errors import ConfigError, choices
 from .base import SkillModel, read_model_file
 
-__all__ = ["MODEL_KINDS", "load_model", "make_model", "model_class"]
+__all__ = ["MODEL_KINDS", "load_model", "make_model", "model_class", "seed_setting"]
 
 # Imported on first use, so that a process that serves TP-GMM skills never imports torch.
 MODEL_KINDS: dict[str, str] = {
@@ -30,6 +31,12 @@ def model_class(kind: str) -> type[SkillModel]:
         raise ConfigError(f"unknown model kind {kind!r}; valid kinds: {choices(MODEL_KINDS)}")
     module, name = MODEL_KINDS[kind].split(":")
     return getattr(importlib.import_module(module), name)
+
+
+def seed_setting(kind: str, seed: int) -> dict[str, int]:
+    """`{"seed": seed}` where the kind's config has a seed, else nothing (TP-GMM has none)."""
+    fields = {f.name for f in dataclasses.fields(model_class(kind).config_class)}
+    return {"seed": seed} if "seed" in fields else {}
 
 
 def make_model(kind: str, config: Any = None, **overrides: Any) -> SkillModel:
