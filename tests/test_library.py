@@ -8,6 +8,7 @@ from service_helpers import line_demos, line_spec
 
 from salat_service.bench import default_data_root
 from salat_service.checkers import resolve_checker
+from salat_service.demos import stack_demos
 from salat_service.errors import ConfigError, DatasetError, InputError
 from salat_service.library import (
     NotTrainedError,
@@ -217,7 +218,7 @@ def test_a_skills_checker_rates_the_training_runs() -> None:
     spec = SkillSpec.from_dict(docker)
     demos, _ = training_demos(spec)
     model = train_skill(spec, demos)
-    rows = np.array([np.concatenate([d.params["start"], d.params["goal"]]) for d in demos])
+    rows = spec.task.join_rows(stack_demos(demos, spec.n_steps)[1])
     A, b = spec.task.frames_from_params(rows)
     accepted = resolve_checker(spec.check)(model.generate(A, b).trajectories, rows)
     assert model.restart_ in (0, 1)
