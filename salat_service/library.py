@@ -534,8 +534,12 @@ class SkillLibrary:
         """
         self.spec(name)
         mv = self._current.get(name)
-        if mv is None:
+        if mv is not None:  # the query path takes no lock
+            return mv
+        with self._lock:  # both again, together: a swap between the reads would look "idle"
+            mv = self._current.get(name)
             status = self.status(name)
+        if mv is None:
             what = {
                 "training": f"is training ({status.stage} {status.fraction:.0%})",
                 "queued": "is queued for training",

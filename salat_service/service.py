@@ -126,11 +126,11 @@ class SkillService:
         return {"skills": [self._summary(name) for name in self.library.names]}
 
     def _summary(self, name: str) -> dict[str, Any]:
-        status = self.library.status(name)
         try:
             mv = self.library.current(name)
-        except NotTrainedError:
-            mv = None
+            status = self.library.status(name)  # a retraining run, if any
+        except NotTrainedError as exc:
+            mv, status = None, exc.status
         state = (
             "ready" if mv is not None else {"idle": "not_trained"}.get(status.state, status.state)
         )

@@ -186,6 +186,31 @@ def test_concurrent_readers_during_swaps(tmp_path: Path) -> None:
     assert load_model(lib.model_path("line", 4)).kind == "tpgmm"
 
 
+def test_a_reader_never_sees_a_trained_skill_as_idle(tmp_path: Path) -> None:
+    # The swap and the end of the run happen between a reader's two looks (model, status).
+    lib = SkillLibrary({"line": line_spec()}, tmp_path)
+    states, done = set(), threading.Event()
+
+    def reader() -> None:
+        while True:
+            trained = done.is_set()
+            try:
+                lib.current("line")
+                return
+            except NotTrainedError as exc:
+                states.add("not served once trained" if trained else exc.status.state)
+            if trained:
+                return
+
+    lib.mark_queued(["line"])
+    t = threading.Thread(target=reader)
+    t.start()
+    lib.train("line", line_demos())
+    done.set()
+    t.join()
+    assert states <= {"queued", "training"}
+
+
 def test_default_data_dir_follows_salat_home(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SALAT_HOME", "/srv/salat")
     assert default_data_dir() == Path("/srv/salat")
