@@ -16,9 +16,15 @@ import pytest
 from conftest import SyntheticTask, draw_queries, make_task
 
 from salat_service.errors import ConfigError, InputError, ModelFormatError
-from salat_service.frames import TaskSpec
+from salat_service.frames import TaskSpec, to_local
 from salat_service.models import Progress, load_model, make_model
-from salat_service.models.salat import SALaT, SALaTConfig, SALiT, restart_seed
+from salat_service.models.salat import (
+    SALaT,
+    SALaTConfig,
+    SALiT,
+    _reproduction_weights,
+    restart_seed,
+)
 
 FAST = {
     "flow_epochs": 80,
@@ -124,20 +130,19 @@ def test_fit_is_deterministic_for_a_seed(synthetic_task: SyntheticTask) -> None:
 def test_progress_events(synthetic_task: SyntheticTask) -> None:
     t = synthetic_task
     events: list[Progress] = []
-    model = SALaT(flow_epochs=30, attention_epochs=40, restarts=1)
+    model = SALaT(flow_epochs=30, attention_epochs=40, joint_epochs=20, restarts=1)
     model.fit(t.trajectories, t.A, t.b, progress=events.append)
-    stages = [e.stage for e in events]
-    assert stages.index("attention") > stages.index("flow")  # flows first
-    assert set(stages) == {"flow", "attention"}
+    stages = list(dict.fromkeys(e.stage for e in events))
+    assert stages == ["flow", "attention", "joint"]
     flow = [e for e in events if e.stage == "flow"]
     assert [e.step for e in flow] == sorted(e.step for e in flow)
     assert all(e.total == 30 and np.isfinite(e.loss) for e in flow)
-    assert events[-1].stage == "attention" and events[-1].step <= 40
+    assert events[-1].stage == "joint" and events[-1].step <= 20
 
 
 def test_restarts_keep_the_run_nearest_the_demonstrations(synthetic_task: SyntheticTask) -> None:
     t = synthetic_task
-    settings = {**FAST, "flow_epochs": 20, "attention_epochs": 20}
+    settings = {**FAST, "flow_epochs": 20, "attention_epochs": 20, "joint_epochs": 0}
     # Restart r of seed 5 is the single run of seed restart_seed(5, r).
     runs = [
         SALaT(**settings, seed=restart_seed(5, r)).fit(t.trajectories, t.A, t.b) for r in (0, 1, 2)
@@ -156,9 +161,49 @@ def test_restarts_keep_the_run_nearest_the_demonstrations(synthetic_task: Synthe
     assert stages == [f"{s}[{r}/3]" for r in (1, 2, 3) for s in ("flow", "attention")]
 
 
+def _best_reproduced(model: SALaT, t: SyntheticTask) -> float:
+    """The smallest variance-weighted reproduction cost over the demonstrations."""
+    generated = model.generate(t.A, t.b).trajectories
+    weights = _reproduction_weights(t.trajectories, to_local(t.trajectories, t.A, t.b))
+    return float((((generated - t.trajectories) ** 2).sum(-1) * weights).mean(-1).min())
+
+
+def test_joint_stage_fits_the_mean_trajectories_to_some_demonstrations(
+    synthetic_task: SyntheticTask,
+) -> None:
+    t = synthetic_task
+    settings = {**FAST, "flow_epochs": 40, "attention_epochs": 40}
+    alone = SALaT(**settings, joint_epochs=0).fit(t.trajectories, t.A, t.b)
+    joint = SALaT(**settings, joint_epochs=200, joint_lr=1e-2).fit(t.trajectories, t.A, t.b)
+    np.testing.assert_array_equal(joint.means_features_, alone.means_features_)  # attention
+    assert not np.allclose(joint.frame_trajectories_, alone.frame_trajectories_)
+    assert _best_reproduced(joint, t) < 0.8 * _best_reproduced(alone, t)
+    np.testing.assert_allclose(joint.latent_mean_, joint.latents_.mean(axis=0))
+    assert joint.train_error_ == pytest.approx(
+        float(
+            np.linalg.norm(joint.generate(t.A, t.b).trajectories - t.trajectories, axis=-1).mean()
+        )
+    )
+
+
+def test_joint_stage_is_refused_when_it_rates_lower(synthetic_task: SyntheticTask) -> None:
+    t = synthetic_task
+    settings = {**FAST, "flow_epochs": 40, "attention_epochs": 40}
+    ratings = iter([1.0, 0.5])  # after the run, after the joint stage
+    refused = SALaT(**settings).fit(t.trajectories, t.A, t.b, score=lambda _: next(ratings))
+    alone = SALaT(**settings, joint_epochs=0).fit(t.trajectories, t.A, t.b)
+    assert refused.train_score_ == 1.0 and refused.train_error_ == alone.train_error_
+    np.testing.assert_array_equal(
+        refused.generate(t.A, t.b).trajectories, alone.generate(t.A, t.b).trajectories
+    )
+    ratings = iter([0.5, 0.5])
+    kept = SALaT(**settings).fit(t.trajectories, t.A, t.b, score=lambda _: next(ratings))
+    assert not np.allclose(kept.frame_trajectories_, alone.frame_trajectories_)
+
+
 def test_a_score_ranks_the_restarts_before_the_error(synthetic_task: SyntheticTask) -> None:
     t = synthetic_task
-    settings = {**FAST, "flow_epochs": 20, "attention_epochs": 20, "restarts": 3}
+    settings = {**FAST, "flow_epochs": 20, "attention_epochs": 20, "joint_epochs": 0, "restarts": 3}
     plain = SALaT(**settings, seed=5).fit(t.trajectories, t.A, t.b)
 
     def far(trajectories: np.ndarray) -> float:  # prefers the run furthest from the demos
@@ -261,6 +306,8 @@ def test_query_with_wrong_number_of_frames(salat: SALaT, synthetic_task: Synthet
         ("seed", -3, "non-negative integer"),
         ("restarts", 0, "positive integer"),
         ("generation_attention", "soft", "hard, sharpened"),
+        ("joint_epochs", -1, "joint_epochs must be a non-negative integer"),
+        ("joint_temperature", 0.0, "joint_temperature must be a positive number"),
     ],
 )
 def test_bad_config_lists_the_valid_choices(field: str, value: object, message: str) -> None:

@@ -17,7 +17,9 @@ mean generation is a few numpy operations.
 Training is full-batch Adam with a cosine learning-rate decay and early stopping on the
 loss; it is deterministic for a given `seed` and thread count. With `restarts`, several
 runs are trained and the one whose mean trajectories for the training queries rate best
-(by the `score` given to `fit`, e.g. a skill's checker) is kept.
+(by the `score` given to `fit`, e.g. a skill's checker) is kept. SALaT then fine-tunes
+the kept run's flows so that, under the trained attention, the frames' mean trajectories
+reproduce some of the demonstrations (`SALaTConfig.joint_epochs`).
 """
 
 from __future__ import annotations
@@ -207,6 +209,26 @@ class SALaTConfig(SALiTConfig):
             `"empirical"` (a Gaussian with the demonstrations' latent covariance) or
             `"prior"` (the GP prior).
         sample_scale: Factor on those deviations.
+        joint_epochs: Most epochs of the joint stage after the restarts (0: none, as in
+            the paper): the kept run's flows are fine-tuned on their negative
+            log-likelihood plus `reproduction_weight` × a soft minimum over the
+            demonstrations of the reproduction cost of the mean trajectories under the
+            trained attention as generation weighs it (held fixed). Flows are otherwise
+            trained alone, so nothing makes the frame each step follows decode its mean
+            latent where the demonstrations are; the soft minimum (not the mean) lets it
+            follow some of them, one mode, instead of the average of two that passes
+            through the obstacle. The fine-tuned flows are kept unless they rate lower on
+            the training queries (`score`). Applied to six saved tunnel models (scored on
+            test draws 0–2), it turned four at 0.00 into 0.22 / 0.30 / 0.36 / 0.01 and two
+            good ones from 0.32 / 0.35 into 0.25 / 0.33 (the second rated lower: refused);
+            two docker-obstacle models moved by at most 0.01 on average. The mean instead
+            of the soft minimum sent every docker-obstacle model through the obstacle
+            (0.00). In the benchmark (seeds 0–2): tunnel 0.22 → 0.27, docker 0.59 → 0.61,
+            docker-obstacle 0.50 → 0.50, training +39 / +8 / +9 s.
+        joint_lr: Initial Adam learning rate of the joint stage (cosine decay to 1 %).
+        joint_temperature: Temperature of that soft minimum, in units of the unit-free
+            reproduction cost (a demonstration's cost is about 0.005–0.05): small values
+            follow the best reproduced demonstrations, large ones all of them.
     """
 
     flow_blocks: int = 1
@@ -220,6 +242,9 @@ class SALaTConfig(SALiTConfig):
     prior_noise: float = 0.1
     sample_source: str = "empirical"
     sample_scale: float = 1.0
+    joint_epochs: int = 300
+    joint_lr: float = 3e-3
+    joint_temperature: float = 0.002
     restarts: int = 3
 
     def __post_init__(self) -> None:
@@ -230,7 +255,18 @@ class SALaTConfig(SALiTConfig):
                 isinstance(value, int) and value >= 1,
                 f"{name} must be a positive integer, got {value!r}",
             )
-        for name in ("flow_lr", "prior_length_scale", "prior_sigma_f", "prior_noise"):
+        _require(
+            isinstance(self.joint_epochs, int) and self.joint_epochs >= 0,
+            f"joint_epochs must be a non-negative integer, got {self.joint_epochs!r}",
+        )
+        for name in (
+            "flow_lr",
+            "prior_length_scale",
+            "prior_sigma_f",
+            "prior_noise",
+            "joint_lr",
+            "joint_temperature",
+        ):
             value = getattr(self, name)
             _require(
                 isinstance(value, int | float) and math.isfinite(value) and value > 0,
@@ -627,11 +663,9 @@ class SALaT(SALiT):
         y = self._torch(local)
         with torch.no_grad():
             self.flow_.set_standardisation(y)
-        scale = 1.0 / (self.n_steps_ * self.dim_)
 
         def loss() -> torch.Tensor:
-            z, logdet = self.flow_(y)
-            return -(prior.log_prob(z) + logdet).mean(dim=0).sum() * scale
+            return _flow_nll(self.flow_, prior, y)[0]
 
         _train(
             list(self.flow_.parameters()),
@@ -643,12 +677,84 @@ class SALaT(SALiT):
             stage="flow",
             progress=progress,
         )
+        return self._decode_mean_latent(y), self.latent_mean_
+
+    def _decode_mean_latent(self, y: torch.Tensor) -> np.ndarray:
+        """Set `latents_` and `latent_mean_` for the local demonstrations `y (N, K, T, D)`.
+
+        Returns:
+            `(K, T, D)` the inverse flow of the mean latent [unit].
+        """
         with torch.no_grad():
             z, _ = self.flow_(y)
             self.latents_ = z.double().numpy()
             self.latent_mean_ = self.latents_.mean(axis=0)
-            frame_traj = self.flow_.inverse(z.mean(dim=0, keepdim=True))[0].double().numpy()
-        return frame_traj, self.latent_mean_
+            return self.flow_.inverse(z.mean(dim=0, keepdim=True))[0].double().numpy()
+
+    def _fit(
+        self,
+        trajectories: np.ndarray,
+        local: np.ndarray,
+        A: np.ndarray,
+        b: np.ndarray,
+        progress: ProgressCallback,
+        score: Score | None,
+    ) -> None:
+        super()._fit(trajectories, local, A, b, progress, score)
+        if self.config.joint_epochs:
+            with _torch_session(self.config.threads, self.config.seed):
+                self._fit_jointly(trajectories, local, A, b, progress, score)
+
+    def _fit_jointly(
+        self,
+        trajectories: np.ndarray,
+        local: np.ndarray,
+        A: np.ndarray,
+        b: np.ndarray,
+        progress: ProgressCallback,
+        score: Score | None,
+    ) -> None:
+        """Fine-tune the flows so that the followed frames' means reproduce some demos.
+
+        See `SALaTConfig.joint_epochs`. The attention network stays as trained, and the
+        reproduction cost weighs the frames with its weights from before this stage.
+        """
+        cfg = self.config
+        before = {k: np.array(v) for k, v in self._arrays().items()}
+        rating_before = self.train_score_
+        y, target = self._torch(local), self._torch(trajectories)
+        A_t, b_t = self._torch(A), self._torch(b)
+        weights = self._torch(_reproduction_weights(trajectories, local))
+        prior = self._prior().to(self._dtype)
+        follow = self._torch(self._attention(to_global(self.frame_trajectories_[None], A, b), b))
+        tau = cfg.joint_temperature
+
+        def loss() -> torch.Tensor:
+            nll, z = _flow_nll(self.flow_, prior, y)
+            per_frame = to_global(self.flow_.inverse(z.mean(dim=0, keepdim=True)), A_t, b_t)
+            err = ((mix(follow, per_frame) - target).pow(2).sum(-1) * weights).mean(-1)
+            soft_min = -tau * (torch.logsumexp(-err / tau, dim=0) - math.log(len(err)))
+            return nll + cfg.reproduction_weight * soft_min
+
+        _train(
+            list(self.flow_.parameters()),
+            loss,
+            epochs=cfg.joint_epochs,
+            lr=cfg.joint_lr,
+            patience=cfg.patience,
+            tol=cfg.tol,
+            stage="joint",
+            progress=progress,
+        )
+        self.frame_trajectories_ = self._decode_mean_latent(y)
+        generated = self._generate(A, b).trajectories
+        if score is not None:
+            rating = float(score(generated))
+            if rating < rating_before:  # training data only decides, as for the restarts
+                self._set_state(self._state(), before)
+                return
+            self.train_score_ = rating
+        self.train_error_ = _mean_distance(generated, trajectories)
 
     def _sample(self, A: np.ndarray, b: np.ndarray, n_samples: int, seed: int) -> Generation:
         """Latent trajectories around the mean, through the inverse flows, then mixed."""
@@ -692,6 +798,22 @@ class SALaT(SALiT):
         self.flow_ = self._new_flow()
         _load_module("flow", self.flow_, arrays)
         super()._set_state(state, arrays)
+
+
+def _flow_nll(
+    flow: RecurrentRealNVP, prior: GPPrior, y: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The flows' loss (`SALaT._frame_trajectories`) and the latents `(N, K, T, D)`.
+
+    Args:
+        flow: The frames' flows.
+        prior: The latent prior, in the training dtype.
+        y: `(N, K, T, D)` local demonstrations [unit].
+    """
+    z, logdet = flow(y)
+    t, d = y.shape[-2:]
+    scale = 1.0 / (t * d)  # multiply, not divide: the documented runs hang on the exact floats
+    return -(prior.log_prob(z) + logdet).mean(dim=0).sum() * scale, z
 
 
 def _module_arrays(prefix: str, module: torch.nn.Module) -> dict[str, np.ndarray]:
