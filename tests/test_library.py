@@ -238,7 +238,13 @@ def test_synthetic_source_uses_the_experiments_demonstrator() -> None:
 def test_a_skills_checker_rates_the_training_runs() -> None:
     docker = load_skills()["docker"].to_dict()
     docker["training"] = {"source": "synthetic:docker", "n_demos": 4, "seed": 1}
-    fast = {"flow_epochs": 20, "attention_epochs": 20, "flow_hidden": 8, "restarts": 2}
+    fast = {
+        "flow_epochs": 20,
+        "attention_epochs": 20,
+        "flow_hidden": 8,
+        "joint_epochs": 10,
+        "restarts": 2,
+    }
     docker["model"] = {"kind": "salat", "settings": fast}
     spec = SkillSpec.from_dict(docker)
     demos, _ = training_demos(spec)

@@ -27,6 +27,7 @@ FAST_SETTINGS: dict[str, dict] = {
         "attention_epochs": 200,
         "flow_hidden": 8,
         "attention_hidden": 8,
+        "joint_epochs": 20,
         "restarts": 1,
     },
 }

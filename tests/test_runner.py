@@ -131,7 +131,9 @@ def test_pick_best_prefers_strict_then_paper() -> None:
 
 
 def test_best_of_for_a_sampling_model(tmp_path: Path) -> None:
-    overrides = {"salat": {"flow_epochs": 15, "attention_epochs": 15, "restarts": 1}}
+    overrides = {
+        "salat": {"flow_epochs": 15, "attention_epochs": 15, "joint_epochs": 10, "restarts": 1}
+    }
     cfg = tiny(methods=("salat",), best_of=4, out=tmp_path, model_overrides=overrides, n_test=5)
     (r,) = run_benchmark(cfg)
     folder = tmp_path / "docker/salat/seed0"

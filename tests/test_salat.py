@@ -31,6 +31,7 @@ FAST = {
     "attention_epochs": 200,
     "flow_hidden": 8,
     "attention_hidden": 8,
+    "joint_epochs": 20,
     "restarts": 1,
 }
 FAST_SALIT = {"attention_epochs": 200, "attention_hidden": 8}
@@ -173,8 +174,9 @@ def test_joint_stage_fits_the_mean_trajectories_to_some_demonstrations(
 ) -> None:
     t = synthetic_task
     settings = {**FAST, "flow_epochs": 40, "attention_epochs": 40}
-    alone = SALaT(**settings, joint_epochs=0).fit(t.trajectories, t.A, t.b)
-    joint = SALaT(**settings, joint_epochs=200, joint_lr=1e-2).fit(t.trajectories, t.A, t.b)
+    alone = SALaT(**{**settings, "joint_epochs": 0}).fit(t.trajectories, t.A, t.b)
+    joint = SALaT(**{**settings, "joint_epochs": 200, "joint_lr": 1e-2})
+    joint.fit(t.trajectories, t.A, t.b)
     np.testing.assert_array_equal(joint.means_features_, alone.means_features_)  # attention
     assert not np.allclose(joint.frame_trajectories_, alone.frame_trajectories_)
     assert _best_reproduced(joint, t) < 0.8 * _best_reproduced(alone, t)
@@ -191,7 +193,7 @@ def test_joint_stage_is_refused_when_it_rates_lower(synthetic_task: SyntheticTas
     settings = {**FAST, "flow_epochs": 40, "attention_epochs": 40}
     ratings = iter([1.0, 0.5])  # after the run, after the joint stage
     refused = SALaT(**settings).fit(t.trajectories, t.A, t.b, score=lambda _: next(ratings))
-    alone = SALaT(**settings, joint_epochs=0).fit(t.trajectories, t.A, t.b)
+    alone = SALaT(**{**settings, "joint_epochs": 0}).fit(t.trajectories, t.A, t.b)
     assert refused.train_score_ == 1.0 and refused.train_error_ == alone.train_error_
     np.testing.assert_array_equal(
         refused.generate(t.A, t.b).trajectories, alone.generate(t.A, t.b).trajectories

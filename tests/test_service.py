@@ -28,6 +28,7 @@ def tiny_salat_docker() -> SkillSpec:
             "flow_epochs": 15,
             "attention_epochs": 15,
             "flow_hidden": 8,
+            "joint_epochs": 10,
             "restarts": 1,
             "seed": 0,
         },
