@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SyntheticTask, draw_queries, make_task
+from test_models_contract import FAST_SETTINGS
 
 from salat_service.errors import ConfigError, InputError, ModelFormatError
 from salat_service.frames import TaskSpec, to_local
@@ -26,15 +27,8 @@ from salat_service.models.salat import (
     restart_seed,
 )
 
-FAST = {
-    "flow_epochs": 80,
-    "attention_epochs": 200,
-    "flow_hidden": 8,
-    "attention_hidden": 8,
-    "joint_epochs": 20,
-    "restarts": 1,
-}
-FAST_SALIT = {"attention_epochs": 200, "attention_hidden": 8}
+FAST = FAST_SETTINGS["salat"]
+FAST_SALIT = FAST_SETTINGS["salit"]
 INPUTS = ["means", "geometry", "means+geometry"]
 
 

@@ -441,11 +441,7 @@ class SALiT(SkillModel):
             tagged = progress if n == 1 else _tagged(progress, f"[{restart + 1}/{n}]")
             with _torch_session(self.config.threads, restart_seed(self.config.seed, restart)):
                 self._fit_once(trajectories, local, A, b, tagged)
-            generated = self._generate(A, b).trajectories
-            rating = 0.0 if score is None else float(score(generated))
-            if not math.isfinite(rating):
-                raise InputError(f"the training score must be a finite number, got {rating}")
-            distance = _mean_distance(generated, trajectories)
+            rating, distance = self._rated(trajectories, A, b, score)
             # The best rating wins, the smaller distance among equals (or without a score).
             if best is None or (rating, -distance) > (best[0], -best[1]):
                 arrays = {k: np.array(v) for k, v in self._arrays().items()}
@@ -454,6 +450,20 @@ class SALiT(SkillModel):
         self.train_score_ = None if score is None else rating
         if n > 1:
             self._set_state(self._state(), arrays)
+
+    def _rated(
+        self, trajectories: np.ndarray, A: np.ndarray, b: np.ndarray, score: Score | None
+    ) -> tuple[float, float]:
+        """The mean trajectories for the training queries: `score` (0 without) and distance.
+
+        Returns:
+            The rating, and the mean distance from the demonstrations `(N, T, D)` [unit].
+        """
+        generated = self._generate(A, b).trajectories
+        rating = 0.0 if score is None else float(score(generated))
+        if not math.isfinite(rating):
+            raise InputError(f"the training score must be a finite number, got {rating}")
+        return rating, _mean_distance(generated, trajectories)
 
     def _fit_once(
         self,
@@ -721,12 +731,11 @@ class SALaT(SALiT):
         """
         cfg = self.config
         before = {k: np.array(v) for k, v in self._arrays().items()}
-        rating_before = self.train_score_
         y, target = self._torch(local), self._torch(trajectories)
         A_t, b_t = self._torch(A), self._torch(b)
         weights = self._torch(_reproduction_weights(trajectories, local))
         prior = self._prior().to(self._dtype)
-        follow = self._torch(self._attention(to_global(self.frame_trajectories_[None], A, b), b))
+        follow = self._torch(self._generate(A, b).attention)
         tau = cfg.joint_temperature
 
         def loss() -> torch.Tensor:
@@ -747,14 +756,12 @@ class SALaT(SALiT):
             progress=progress,
         )
         self.frame_trajectories_ = self._decode_mean_latent(y)
-        generated = self._generate(A, b).trajectories
-        if score is not None:
-            rating = float(score(generated))
-            if rating < rating_before:  # training data only decides, as for the restarts
-                self._set_state(self._state(), before)
-                return
-            self.train_score_ = rating
-        self.train_error_ = _mean_distance(generated, trajectories)
+        rating, distance = self._rated(trajectories, A, b, score)
+        if score is not None and rating < self.train_score_:  # training data decides
+            self._set_state(self._state(), before)
+            return
+        self.train_score_ = None if score is None else rating
+        self.train_error_ = distance
 
     def _sample(self, A: np.ndarray, b: np.ndarray, n_samples: int, seed: int) -> Generation:
         """Latent trajectories around the mean, through the inverse flows, then mixed."""
