@@ -7,6 +7,7 @@ import pytest
 from salat_service.bench import check, get_experiment, sample_queries, synthesize
 from salat_service.bench.runner import (
     BenchConfig,
+    _make,
     format_table,
     pick_best,
     run_benchmark,
@@ -17,6 +18,7 @@ from salat_service.cli import main
 from salat_service.demos import stack_demos
 from salat_service.errors import ConfigError, DatasetError
 from salat_service.models import make_model
+from salat_service.skills import default_skills_dir, load_skill
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -154,6 +156,17 @@ def test_models_without_sampling_have_no_best_of_column() -> None:
     assert r.best_paper is None and r.best_strict is None
     row = format_table(summarize([r]), best_of=3).splitlines()[2]
     assert row.split(" | ")[5] == "–"
+
+
+def test_a_method_trains_with_its_shipped_skill_settings_under_seed_and_overrides() -> None:
+    exp = get_experiment("docker_obstacle_tunnel")
+    own = dict(load_skill(default_skills_dir() / exp.name).model.settings)
+    assert own.pop("seed") == 0 and own, "the tunnel skill sets attention weights of its own"
+    model = _make(exp, "salat", 4, {"attention_epochs": 7})
+    assert model.config.seed == 4 and model.config.attention_epochs == 7
+    assert {k: getattr(model.config, k) for k in own} == own
+    # The skill is a SALaT skill: a SALiT run keeps SALiT's defaults.
+    assert _make(exp, "salit", 4, {}).config == make_model("salit", seed=4).config
 
 
 def test_bad_configurations() -> None:

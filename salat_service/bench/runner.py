@@ -3,8 +3,9 @@
     results = run_benchmark(BenchConfig(experiments=("docker",), methods=("tpgmm",)))
     print(format_table(summarize(results)))
 
-For every (experiment, method, seed): the model (`make_model(method, seed=seed)` where its
-config has a seed) is trained on the experiment's training demonstrations (the paper's
+For every (experiment, method, seed): the model (with the settings of the experiment's
+shipped skill, `skills/<experiment>`, where it is of that kind, and the seed where its
+config has one) is trained on the experiment's training demonstrations (the paper's
 human data when present, else the synthetic demonstrator on training-range queries), with
 the strict checker on the training queries as its `score` (which of its training runs to
 keep, for models with restarts), then generates the mean trajectory for each test query
@@ -32,7 +33,7 @@ from ..checkers import resolve_checker, success_rate
 from ..demos import Demonstration, stack_demos
 from ..errors import ConfigError, DatasetError, InputError, choices
 from ..models import MODEL_KINDS, SkillModel, make_model, seed_setting
-from ..skills import CheckSpec
+from ..skills import CheckSpec, default_skills_dir, load_skill
 from .dataset import QUERIES_FILE, default_data_root, load_demo_folder, load_paper_dataset
 from .dataset import load_queries as load_query_file
 from .docker import blocked_openings, check_details
@@ -231,9 +232,17 @@ def _training_data(exp: Experiment, cfg: BenchConfig) -> tuple[list[Demonstratio
     return demos, f"synthetic: {n} demonstrations on training-range queries (seed {cfg.data_seed})"
 
 
-def _make(method: str, seed: int, overrides: Mapping[str, Any]) -> SkillModel:
-    """A new model; the seed goes to its config where the config has one."""
-    return make_model(method, **seed_setting(method, seed), **dict(overrides))
+def _make(exp: Experiment, method: str, seed: int, overrides: Mapping[str, Any]) -> SkillModel:
+    """A new model with the settings the experiment's shipped skill gives it, if any.
+
+    The skill's `[model.settings]` apply where the skill is of this kind; the seed (where
+    the config has one) and `overrides` are laid over them.
+    """
+    settings = {**seed_setting(method, seed), **dict(overrides)}
+    folder = default_skills_dir() / exp.name
+    if folder.is_dir():
+        settings = dict(load_skill(folder).trained_as(method, settings).model.settings)
+    return make_model(method, **settings)
 
 
 def _median_ms(fn: Callable[[], Any], repeats: int) -> float:
@@ -260,7 +269,7 @@ def _run_one(
 ) -> Result:
     traj, params = stack_demos(demos, exp.n_steps)
     A, b = exp.task.frames_from_params(params)
-    model = _make(method, seed, cfg.model_overrides.get(method, {}))
+    model = _make(exp, method, seed, cfg.model_overrides.get(method, {}))
     score = success_rate(
         resolve_checker(CheckSpec(f"docker:{exp.name}")), exp.task.join_rows(params)
     )

@@ -88,7 +88,10 @@ class SALiTConfig:
             unit-free (the demonstrations' spread divides it), so this weight means the
             same for a skill in metres or in centimetres.
         entropy_weight: Weight of the per-step attention entropy cost.
-        diversity_weight: Weight of `log K − H(time-averaged attention)`.
+        diversity_weight: Weight of `log K − H(time-averaged attention)`. At 10 it holds
+            each frame near an equal share of the steps; the tunnel skill sets 1 (with
+            reproduction 30), which lets its start frame lead the whole way back into the
+            docker (`skills/docker_obstacle_tunnel/skill.toml`).
         smoothness_weight: Weight of the attention smoothness cost.
         sharpen: Inverse temperature applied to the attention at generation (1 = none)
             when `generation_attention` is `"sharpened"`.
