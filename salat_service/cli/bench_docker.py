@@ -57,15 +57,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="N",
         help="also report best of N samples per query, for models that sample (default off)",
     )
+    _add_set(p)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _add_set(p: argparse.ArgumentParser) -> None:
+    """The `--set METHOD.FIELD=VALUE` option of the benchmarks that train skills."""
     p.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="METHOD.FIELD=VALUE",
-        help="override a model config field, e.g. salat.flow_epochs=500 (repeatable)",
+        help="override a model config field over the shipped skill's settings, "
+        "e.g. salat.flow_epochs=500 (repeatable)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_run)
 
 
 def _names(value: str, valid: dict[str, Any], what: str) -> tuple[str, ...]:

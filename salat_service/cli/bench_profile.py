@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..errors import choices
 from ..models import MODEL_KINDS
-from .bench_docker import _names, _overrides, _seeds
+from .bench_docker import _add_set, _names, _overrides, _seeds
 
 __all__ = ["register"]
 
@@ -40,13 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--robot", default="panda", help="robot model to run IK on (default panda)")
     p.add_argument("--out", type=Path, help="write trajectories, results, plots, results.md here")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="METHOD.FIELD=VALUE",
-        help="override a model config field, e.g. salat.flow_epochs=500 (repeatable)",
-    )
+    _add_set(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
