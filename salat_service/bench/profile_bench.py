@@ -33,7 +33,7 @@ from ..errors import ConfigError, InputError, choices
 from ..frames import LAYOUTS
 from ..kinematics import load_robot
 from ..library import train_skill, training_demos
-from ..models import MODEL_KINDS, Progress, seed_setting
+from ..models import MODEL_KINDS, Progress
 from ..skills import SkillSpec, default_skills_dir, load_skill
 from .plots import _FAIL, _OK, _placed, _pyplot, save_figure
 from .profile import (
@@ -46,7 +46,7 @@ from .profile import (
     profile_mode,
     sample_test_queries,
 )
-from .runner import _mean_std, _pm, write_results
+from .runner import _mean_std, _pm, _spec_for, write_results
 
 __all__ = [
     "CONDITIONS",
@@ -205,11 +205,6 @@ def failed_conditions(details: Mapping[str, np.ndarray]) -> dict[str, np.ndarray
 
 def _modes(mode: np.ndarray) -> dict[str, float]:
     return {f"{m:+d}" if m else "0": float(np.mean(mode == m)) for m in (1, -1, 0)}
-
-
-def _spec_for(spec: SkillSpec, method: str, seed: int, overrides: Mapping[str, Any]) -> SkillSpec:
-    """The skill trained as `method`: the spec's settings where it is its own kind, the seed."""
-    return spec.trained_as(method, {**seed_setting(method, seed), **overrides})
 
 
 def _score(

@@ -33,7 +33,7 @@ from ..checkers import resolve_checker, success_rate
 from ..demos import Demonstration, stack_demos
 from ..errors import ConfigError, DatasetError, InputError, choices
 from ..models import MODEL_KINDS, SkillModel, make_model, seed_setting
-from ..skills import CheckSpec, default_skills_dir, load_skill
+from ..skills import CheckSpec, SkillSpec, default_skills_dir, load_skill
 from .dataset import QUERIES_FILE, default_data_root, load_demo_folder, load_paper_dataset
 from .dataset import load_queries as load_query_file
 from .docker import blocked_openings, check_details
@@ -232,17 +232,19 @@ def _training_data(exp: Experiment, cfg: BenchConfig) -> tuple[list[Demonstratio
     return demos, f"synthetic: {n} demonstrations on training-range queries (seed {cfg.data_seed})"
 
 
-def _make(exp: Experiment, method: str, seed: int, overrides: Mapping[str, Any]) -> SkillModel:
-    """A new model with the settings the experiment's shipped skill gives it, if any.
+def _spec_for(spec: SkillSpec, method: str, seed: int, overrides: Mapping[str, Any]) -> SkillSpec:
+    """The skill trained as `method`: the spec's settings where it is its own kind, the seed."""
+    return spec.trained_as(method, {**seed_setting(method, seed), **overrides})
 
-    The skill's `[model.settings]` apply where the skill is of this kind; the seed (where
-    the config has one) and `overrides` are laid over them.
+
+def _make(exp: Experiment, method: str, seed: int, overrides: Mapping[str, Any]) -> SkillModel:
+    """A new model as the experiment's shipped skill (`skills/<experiment>`) trains it.
+
+    Raises:
+        ConfigError: The shipped skill is missing or invalid (the message names the file).
     """
-    settings = {**seed_setting(method, seed), **dict(overrides)}
-    folder = default_skills_dir() / exp.name
-    if folder.is_dir():
-        settings = dict(load_skill(folder).trained_as(method, settings).model.settings)
-    return make_model(method, **settings)
+    spec = _spec_for(load_skill(default_skills_dir() / exp.name), method, seed, overrides)
+    return make_model(method, **spec.model.settings)
 
 
 def _median_ms(fn: Callable[[], Any], repeats: int) -> float:
