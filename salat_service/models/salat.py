@@ -447,12 +447,20 @@ class SALiT(SkillModel):
             rating, distance = self._rated(trajectories, A, b, score)
             # The best rating wins, the smaller distance among equals (or without a score).
             if best is None or (rating, -distance) > (best[0], -best[1]):
-                arrays = {k: np.array(v) for k, v in self._arrays().items()}
+                arrays = self._snapshot()
                 best = (rating, distance, restart, arrays)
         rating, self.train_error_, self.restart_, arrays = best
         self.train_score_ = None if score is None else rating
         if n > 1:
-            self._set_state(self._state(), arrays)
+            self._restore(arrays)
+
+    def _snapshot(self) -> dict[str, np.ndarray]:
+        """Copies of the learned arrays, which later training does not touch (`_restore`)."""
+        return {k: np.array(v) for k, v in self._arrays().items()}
+
+    def _restore(self, arrays: dict[str, np.ndarray]) -> None:
+        """Put back the learned arrays of a `_snapshot`."""
+        self._set_state(self._state(), arrays)
 
     def _rated(
         self, trajectories: np.ndarray, A: np.ndarray, b: np.ndarray, score: Score | None
@@ -733,7 +741,7 @@ class SALaT(SALiT):
         reproduction cost weighs the frames with its weights from before this stage.
         """
         cfg = self.config
-        before = {k: np.array(v) for k, v in self._arrays().items()}
+        before = self._snapshot()
         y, target = self._torch(local), self._torch(trajectories)
         A_t, b_t = self._torch(A), self._torch(b)
         weights = self._torch(_reproduction_weights(trajectories, local))
@@ -761,7 +769,7 @@ class SALaT(SALiT):
         self.frame_trajectories_ = self._decode_mean_latent(y)
         rating, distance = self._rated(trajectories, A, b, score)
         if score is not None and rating < self.train_score_:  # training data decides
-            self._set_state(self._state(), before)
+            self._restore(before)
             return
         self.train_score_ = None if score is None else rating
         self.train_error_ = distance
