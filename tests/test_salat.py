@@ -19,6 +19,7 @@ from test_models_contract import FAST_SETTINGS
 from salat_service.errors import ConfigError, InputError, ModelFormatError
 from salat_service.frames import TaskSpec, to_local
 from salat_service.models import Progress, load_model, make_model
+from salat_service.models.alignment import align_in_time, warp_in_time
 from salat_service.models.salat import (
     SALaT,
     SALaTConfig,
@@ -304,6 +305,7 @@ def test_query_with_wrong_number_of_frames(salat: SALaT, synthetic_task: Synthet
         ("generation_attention", "soft", "hard, sharpened"),
         ("joint_epochs", -1, "joint_epochs must be a non-negative integer"),
         ("joint_temperature", 0.0, "joint_temperature must be a positive number"),
+        ("time_alignment", "fast", "dtw, none"),
     ],
 )
 def test_bad_config_lists_the_valid_choices(field: str, value: object, message: str) -> None:
@@ -341,14 +343,36 @@ def test_model_file_with_missing_arrays_is_refused(salat: SALaT, tmp_path: Path)
         load_model(path)
 
 
+def _drop_new_fields(config: dict) -> None:
+    config.pop("generation_attention")
+    config.pop("time_alignment")
+
+
+@pytest.mark.parametrize("kind", ["salit", "salat"])
+def test_time_alignment_trains_every_stage_on_the_aligned_demonstrations(kind: str) -> None:
+    t = make_task(n_demos=5, seed=2)
+    warps = align_in_time(to_local(t.trajectories, t.A, t.b))
+    assert not np.allclose(warps, np.arange(warps.shape[1]))  # the demos differ in timing
+    settings = FAST_SETTINGS[kind]
+    aligned = make_model(kind, **settings, time_alignment="dtw").fit(t.trajectories, t.A, t.b)
+    by_hand = make_model(kind, **settings).fit(warp_in_time(t.trajectories, warps), t.A, t.b)
+    plain = make_model(kind, **settings).fit(t.trajectories, t.A, t.b)
+    queries = make_task(n_demos=3, seed=9)
+    out = aligned.generate(queries.A, queries.b).trajectories
+    # Equal up to rounding: the model warps the local views, by hand the global ones.
+    np.testing.assert_allclose(out, by_hand.generate(queries.A, queries.b).trajectories, atol=1e-6)
+    assert not np.allclose(out, plain.generate(queries.A, queries.b).trajectories)
+
+
 def test_hard_attention_follows_the_most_attended_frame(salat: SALaT, tmp_path: Path) -> None:
     t = make_task(n_demos=3, seed=5)
     assert salat.config.generation_attention == "hard"
     hard = salat.generate(t.A, t.b)
     # A file written before hard attention existed has no such field: it stays sharpened.
-    path = _rewritten(salat, tmp_path / "old.safetensors", lambda c: c.pop("generation_attention"))
+    path = _rewritten(salat, tmp_path / "old.safetensors", _drop_new_fields)
     old = load_model(path)
     assert old.config.generation_attention == "sharpened"
+    assert old.config.time_alignment == "none"
     soft = old.generate(t.A, t.b)
     lead = soft.attention.argmax(-1)  # (B, T)
     assert not np.array_equal(soft.attention, hard.attention)

@@ -35,6 +35,7 @@ import torch
 
 from ..errors import ConfigError, InputError, choices
 from ..frames import to_global
+from .alignment import align_in_time, warp_in_time
 from .attention import (
     RecurrentAttention,
     attention_costs,
@@ -53,6 +54,7 @@ GENERATION_ATTENTIONS = ("hard", "sharpened")
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 SAMPLE_SOURCES = ("empirical", "prior")
 STANDARDISATIONS = ("global", "per_step")
+TIME_ALIGNMENTS = ("none", "dtw")
 _DIMS = (2, 3)
 
 
@@ -120,6 +122,14 @@ class SALiTConfig:
             demonstrations among equals or without a score: training data only. Runs
             differ where training finds different local optima: the flows' mean latent
             sometimes decodes away from every demonstration.
+        time_alignment: `"dtw"` aligns the demonstrations in time before training, by
+            dynamic time warping in all frames at once (`alignment.py`), so that each
+            step holds one phase of the task; `"none"` trains on them as recorded (the
+            paper, the default). SALaT on seeds 0-2 / 3-5 (README, "Time alignment"):
+            docker-obstacle 0.57 / 0.61 against 0.50 / 0.53, the tunnel 0.42 / 0.43
+            against 0.36 / 0.50 (0.43 both over the six, with a narrower spread), so
+            both skills set `"dtw"`; docker 0.58 / 0.63 against 0.61 / 0.63, so the
+            docker skill trains on the demonstrations as recorded.
         seed: Seed of the weight initialisation.
     """
 
@@ -138,6 +148,7 @@ class SALiTConfig:
     dtype: str = "float32"
     threads: int = 1
     restarts: int = 1
+    time_alignment: str = "none"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -151,6 +162,10 @@ class SALiTConfig:
             f"valid: {choices(GENERATION_ATTENTIONS)}",
         )
         _require(self.dtype in DTYPES, f"unknown dtype {self.dtype!r}; valid: {choices(DTYPES)}")
+        _require(
+            self.time_alignment in TIME_ALIGNMENTS,
+            f"unknown time_alignment {self.time_alignment!r}; valid: {choices(TIME_ALIGNMENTS)}",
+        )
         for name in ("attention_hidden", "attention_epochs", "patience", "threads", "restarts"):
             value = getattr(self, name)
             _require(
@@ -438,6 +453,21 @@ class SALiT(SkillModel):
             raise InputError(
                 f"{self.kind} models take trajectories of dimension 2 or 3, got D = {self.dim_}"
             )
+        if self.config.time_alignment == "dtw":
+            warps = align_in_time(local)
+            trajectories, local = warp_in_time(trajectories, warps), warp_in_time(local, warps)
+        self._fit_aligned(trajectories, local, A, b, progress, score)
+
+    def _fit_aligned(
+        self,
+        trajectories: np.ndarray,
+        local: np.ndarray,
+        A: np.ndarray,
+        b: np.ndarray,
+        progress: ProgressCallback,
+        score: Score | None,
+    ) -> None:
+        """The training runs on demonstrations as `time_alignment` leaves them."""
         n = self.config.restarts
         best: tuple[float, float, int, dict[str, np.ndarray]] | None = None
         for restart in range(n):
@@ -712,7 +742,7 @@ class SALaT(SALiT):
             self.latent_mean_ = self.latents_.mean(axis=0)
             return self.flow_.inverse(z.mean(dim=0, keepdim=True))[0].double().numpy()
 
-    def _fit(
+    def _fit_aligned(
         self,
         trajectories: np.ndarray,
         local: np.ndarray,
@@ -721,7 +751,7 @@ class SALaT(SALiT):
         progress: ProgressCallback,
         score: Score | None,
     ) -> None:
-        super()._fit(trajectories, local, A, b, progress, score)
+        super()._fit_aligned(trajectories, local, A, b, progress, score)
         if self.config.joint_epochs:
             with _torch_session(self.config.threads, self.config.seed):
                 self._fit_jointly(trajectories, local, A, b, progress, score)
