@@ -19,7 +19,8 @@ loss; it is deterministic for a given `seed` and thread count. With `restarts`, 
 runs are trained and the one whose mean trajectories for the training queries rate best
 (by the `score` given to `fit`, e.g. a skill's checker) is kept. SALaT then fine-tunes
 the kept run's flows so that, under the trained attention, the frames' mean trajectories
-reproduce some of the demonstrations (`SALaTConfig.joint_epochs`).
+reproduce some of the demonstrations (`SALaTConfig.joint_epochs`). Either model can first
+align the demonstrations in time (`SALiTConfig.time_alignment`, `alignment.py`).
 """
 
 from __future__ import annotations
