@@ -119,8 +119,10 @@ def align_in_time(local: np.ndarray, *, iterations: int = 2, window: int = 5) ->
         raise InputError("time alignment needs finite demonstrations of at least 2 steps")
     seqs = local.transpose(0, 2, 1, 3).reshape(n, t, k * d)
     seqs = seqs / np.maximum(seqs.reshape(-1, k * d).std(axis=0), 1e-12)
-    medoid = np.argmin(((seqs[:, None] - seqs[None]) ** 2).sum(axis=(2, 3)).sum(axis=1))
-    reference = seqs[medoid]
+    flat = seqs.reshape(n, -1)
+    # Squared distances through the Gram matrix: (N, N), not an (N, N, T, F) difference.
+    sq = (flat**2).sum(axis=1)
+    reference = seqs[np.argmin((sq[:, None] + sq[None] - 2 * flat @ flat.T).sum(axis=1))]
     warps = np.tile(np.arange(t, dtype=float), (n, 1))
     for _ in range(iterations):
         cost = ((seqs[:, :, None, :] - reference[None, None]) ** 2).sum(axis=-1)
