@@ -21,21 +21,14 @@ def _naive_dtw(cost: np.ndarray) -> np.ndarray:
     return acc
 
 
-def _demos(phase_shifts: list[float]) -> tuple[np.ndarray, np.ndarray]:
-    """Two-frame local demonstrations of one path, each run with its own timing.
-
-    Returns:
-        `(N, 2, T, 2)` local demonstrations and `(N, T)` the step of the path each shows.
-    """
+def _demos(phase_shifts: list[float]) -> np.ndarray:
+    """`(N, 2, T, 2)` two-frame local demonstrations of one path, each with its own timing."""
     s = np.linspace(0.0, 1.0, T)
-    timings = []
-    for shift in phase_shifts:
-        # A monotone time law that dwells early (shift > 0) or late (shift < 0).
-        timings.append(s + shift * np.sin(np.pi * s) / np.pi)
-    timings = np.array(timings)
+    # Monotone time laws that dwell early (shift > 0) or late (shift < 0).
+    timings = s + np.asarray(phase_shifts)[:, None] * np.sin(np.pi * s) / np.pi
     path = np.stack([np.cos(3 * timings), np.sin(5 * timings)], axis=-1)
     second = np.stack([timings, timings**2], axis=-1) * 4.0 - 1.0
-    return np.stack([path, second], axis=1), timings
+    return np.stack([path, second], axis=1)
 
 
 def test_the_vectorised_recursion_is_the_textbook_one() -> None:
@@ -46,7 +39,7 @@ def test_the_vectorised_recursion_is_the_textbook_one() -> None:
 
 
 def test_demonstrations_that_differ_only_in_timing_are_brought_into_step() -> None:
-    local, _ = _demos([0.6, -0.6, 0.3, 0.0, -0.3])
+    local = _demos([0.6, -0.6, 0.3, 0.0, -0.3])
     aligned = warp_in_time(local, align_in_time(local))
     before = local.std(axis=0).mean()
     after = aligned.std(axis=0).mean()
@@ -54,7 +47,7 @@ def test_demonstrations_that_differ_only_in_timing_are_brought_into_step() -> No
 
 
 def test_warps_run_from_start_to_end_without_going_back() -> None:
-    local, _ = _demos([0.5, -0.5, 0.2])
+    local = _demos([0.5, -0.5, 0.2])
     warps = align_in_time(local)
     assert warps.shape == (3, T)
     assert (np.diff(warps, axis=1) >= 0).all()
@@ -63,7 +56,7 @@ def test_warps_run_from_start_to_end_without_going_back() -> None:
 
 
 def test_identical_demonstrations_are_left_as_they_are() -> None:
-    local, _ = _demos([0.4, 0.4, 0.4])
+    local = _demos([0.4, 0.4, 0.4])
     warps = align_in_time(local)
     np.testing.assert_allclose(warps, np.tile(np.arange(T, dtype=float), (3, 1)))
     np.testing.assert_allclose(warp_in_time(local, warps), local)
@@ -83,7 +76,7 @@ def test_warping_only_moves_points_along_their_own_path() -> None:
 
 
 def test_non_finite_demonstrations_are_refused() -> None:
-    local, _ = _demos([0.2, -0.2])
+    local = _demos([0.2, -0.2])
     local[1, 0, 5, 1] = np.nan
     with pytest.raises(InputError, match="finite"):
         align_in_time(local)
