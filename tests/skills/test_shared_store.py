@@ -8,6 +8,7 @@ tests/network/test_fleet.py.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,8 +104,10 @@ def test_versions_definitions_and_rollbacks_reach_the_other_replica(
         assert b.library.current("line").version == 1
 
         a.library.define(SkillSpec.from_dict(TELEOP))
-        with b.seen:
-            b.seen.wait_for(lambda: "wave" in b.library.names, DEADLINE)
+        # A followed definition adds the skill without an event: polled.
+        deadline = time.monotonic() + DEADLINE
+        while "wave" not in b.library.names and time.monotonic() < deadline:
+            time.sleep(0.02)
         assert "wave" in b.library.names and b.library.spec("wave").dim == 2
         with pytest.raises(ConfigError, match="exists already"):
             b.library.define(SkillSpec.from_dict(TELEOP))
