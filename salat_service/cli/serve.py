@@ -11,6 +11,7 @@ import threading
 
 from ..network.config import DEFAULT_ENDPOINT, MODES
 from ..network.server import ServeOptions, ServerConfig, serve
+from ..skills.retrain import DEFAULT_JOBS
 from ..skills.spec import TRAINING_PRIORITIES
 
 __all__ = ["register"]
@@ -80,6 +81,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "no share of a busy host), low (nice +5) or normal (the server's); default each "
         "skill's [training] priority (low unless set)",
     )
+    p.add_argument(
+        "--train-jobs",
+        type=int,
+        default=DEFAULT_JOBS,
+        help=f"training runs at once, each of another skill (default {DEFAULT_JOBS})",
+    )
     p.add_argument("--no-progress", action="store_true", help="no training progress bar")
     p.add_argument(
         "--replicate",
@@ -124,6 +131,7 @@ def _run(args: argparse.Namespace) -> int:
         signing_key=args.signing_key,
         trusted_keys=tuple(args.trusted_key),
         train_priority=args.train_priority,
+        train_jobs=args.train_jobs,
         server=ServerConfig(
             namespace=args.namespace,
             server_id=args.server_id,

@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from ..errors import ConfigError
+from ..skills.retrain import DEFAULT_JOBS, check_jobs
 from .config import wait_until_set
 from .jobs import JobQueue
 from .service import SkillService, default_mode, to_wire_error
@@ -527,6 +528,7 @@ class ServeOptions:
         trusted_keys: The trainers' public keys (PEM) whose announcements are imported.
         train_priority: CPU priority of every skill's training process, one of
             `skills.spec.TRAINING_PRIORITIES`; default each skill's `[training] priority`.
+        train_jobs: Training runs at once, each of another skill (`retrain.Retrainer`).
         server: Server settings (namespace, id, workers, queue).
     """
 
@@ -543,6 +545,7 @@ class ServeOptions:
     signing_key: str | None = None
     trusted_keys: tuple[str, ...] = ()
     train_priority: str | None = None
+    train_jobs: int = DEFAULT_JOBS
     server: ServerConfig = field(default_factory=ServerConfig)
 
     def __post_init__(self) -> None:
@@ -550,6 +553,7 @@ class ServeOptions:
 
         if self.train_priority is not None:
             check_priority(self.train_priority, "train priority")
+        check_jobs(self.train_jobs)
 
     def replicator(self, library: Any, keys: Keys) -> Any:
         """The `Replicator` these options ask for, or `None` (replication off).
@@ -605,11 +609,11 @@ def serve(options: ServeOptions, stop: threading.Event) -> None:
     ingest on the server's session (the store `options.store`, recovered first: sessions a
     killed server left open are reported lost), and answers the operations queryables
     (define, train, rollback, demos; `operations.Operations`). Training, first and re-,
-    runs in a spawned process at lower CPU priority (`options.train_priority`, else each
-    skill's `[training] priority`) driven by one background thread (`retrain.Retrainer`,
-    thread `retrain.TRAINING_THREAD`), so that queries keep this process's GIL; skills
-    without a model answer `not_trained` meanwhile. On stop, the training process is
-    terminated.
+    runs in spawned processes at lower CPU priority (`options.train_priority`, else each
+    skill's `[training] priority`), `options.train_jobs` at a time, driven by background
+    threads (`retrain.Retrainer`, threads `retrain.TRAINING_THREAD`…), so that queries
+    keep this process's GIL; skills without a model answer `not_trained` meanwhile. On
+    stop, the training processes are terminated.
 
     Replicas share versions one of two ways. With a PostgreSQL store, definitions, versions
     and current versions are the database's: a `following.VersionFollower` serves what
@@ -661,6 +665,7 @@ def _serve(
         progress=options.progress,
         priority=options.train_priority,
         holder=server_id,
+        jobs=options.train_jobs,
     )
     handlers = Operations(library, retrainer, store, keys).handlers()
     replicator = options.replicator(library, keys)

@@ -20,8 +20,9 @@ make it current), and a `rejected` event says why.
 
 Training runs in a spawned child process at the skill's `[training] priority` (default
 `low`: nice +5; `Retrainer(priority=...)` sets one for every skill; `train_spawned`),
-driven by one background thread, one skill at a time; queries keep being answered by the
-current version.
+driven by background threads, `jobs` runs at a time (default 2, so that a first start
+trains two shipped skills at once) and one run of a skill at a time; queries keep being
+answered by the current version.
 
 Replicas of one shared store (`VersionStore.shared`): a run trains only while it holds the
 skill's training lease (`VersionStore.try_lock_training`, a PostgreSQL advisory lock that
@@ -36,11 +37,12 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
 from ..core.demos import Demonstration
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..models import SkillModel
 from ..store import Store
 from ..store.versions import Lease, VersionRecord
@@ -52,11 +54,14 @@ from .spec import SkillSpec, check_priority
 from .training import TrainingCancelled, TrainingStatus, new_run_id
 from .versions import ModelVersion
 
-__all__ = ["TRAINING_THREAD", "Retrainer"]
+__all__ = ["DEFAULT_JOBS", "TRAINING_THREAD", "Retrainer", "check_jobs"]
 
 log = logging.getLogger(__name__)
 
-TRAINING_THREAD = "salat-training"
+TRAINING_THREAD = "salat-training"  # the first training thread's name; the others add -1, -2…
+
+# Training runs at once (`Retrainer`, `salat serve --train-jobs`).
+DEFAULT_JOBS = 2
 
 # How often a run waiting for another replica's training lease asks again [s].
 LEASE_RETRY = 1.0
@@ -77,6 +82,17 @@ class _Request:
     last_demo: int = 0
 
 
+def check_jobs(jobs: object) -> int:
+    """`jobs` if it is a valid number of training runs at once.
+
+    Raises:
+        ConfigError: It is not a positive integer.
+    """
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError(f"training jobs must be a positive integer, got {jobs!r}")
+    return jobs
+
+
 class Retrainer:
     """The training thread of a serving process, with the retrain policy.
 
@@ -90,9 +106,13 @@ class Retrainer:
             --train-priority`); default each skill's `[training] priority`.
         holder: Names this server to the replicas of a shared store (its server id): in
             the training lease, and as the `trainer` of the versions it stores.
+        jobs: Runs trained at once, each of another skill. Two by default: on a first
+            start nothing serves the untrained skills yet, and the children's lower
+            priority keeps the server's queries ahead of them on a busy core.
 
     Raises:
-        ConfigError: `priority` is not one of `spec.TRAINING_PRIORITIES`.
+        ConfigError: `priority` is not one of `spec.TRAINING_PRIORITIES`, or `jobs` is
+            not a positive integer.
     """
 
     def __init__(
@@ -104,7 +124,9 @@ class Retrainer:
         progress: bool = False,
         priority: str | None = None,
         holder: str = "",
+        jobs: int = DEFAULT_JOBS,
     ) -> None:
+        self.jobs = check_jobs(jobs)
         self.library = library
         self.store = store
         self.spawn = spawn
@@ -112,14 +134,14 @@ class Retrainer:
         self.priority = None if priority is None else check_priority(priority, "train priority")
         self.holder = holder
         self._pending: dict[str, _Request] = {}  # skill -> its queued run, in the order queued
-        self._active: str | None = None
+        self._active: set[str] = set()  # skills training now
         self._wake = threading.Condition()
         self._stopped = False
         self._source: dict[str, tuple[list[Demonstration], str]] = {}
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
 
     def start(self, train_untrained: bool = True) -> None:
-        """Start the training thread; queue every skill the policy says is due.
+        """Start the training threads; queue every skill the policy says is due.
 
         Args:
             train_untrained: Also queue skills with no version that have source
@@ -129,16 +151,19 @@ class Retrainer:
             reason = self.due(name, untrained=train_untrained)
             if reason:
                 self.request(name, reason)
-        self._thread = threading.Thread(target=self._run, name=TRAINING_THREAD, daemon=True)
-        self._thread.start()
+        for i in range(self.jobs):
+            name = TRAINING_THREAD if i == 0 else f"{TRAINING_THREAD}-{i}"
+            self._threads.append(threading.Thread(target=self._run, name=name, daemon=True))
+            self._threads[-1].start()
 
     def close(self, timeout: float = 0.5) -> None:
         """Stop: the run in progress is cancelled (`SkillLibrary.close` ends it)."""
         with self._wake:
             self._stopped = True
             self._wake.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout=timeout)
+        deadline = time.monotonic() + timeout
+        for thread in self._threads:
+            thread.join(timeout=max(0.0, deadline - time.monotonic()))
 
     # ------------------------------------------------------------------ policy
     def _last_demo_id(self, name: str) -> int | None:
@@ -181,7 +206,7 @@ class Retrainer:
         with self._wake:
             # A run queued or under way already: demonstrations arriving meanwhile count
             # toward the next one (from the new version's `last_demo_id`).
-            if outcome.skill == self._active or outcome.skill in self._pending:
+            if outcome.skill in self._active or outcome.skill in self._pending:
                 return
         try:
             reason = self.due(outcome.skill)
@@ -226,7 +251,7 @@ class Retrainer:
             run = new_run_id()
             self._pending[name] = self._asked(name, run)
             position = len(self._pending) - 1
-            if self._active != name:
+            if name not in self._active:
                 self.library.mark_queued([name], run)
             self._wake.notify_all()
         log.info("skill %s: training run %s queued (%s)", name, run, reason)
@@ -244,21 +269,29 @@ class Retrainer:
     def _run(self) -> None:
         while True:
             with self._wake:
-                while not self._pending and not self._stopped:
+                while not self._stopped and (taken := self._take()) is None:
                     self._wake.wait()
                 if self._stopped:
                     return
-                self._active = next(iter(self._pending))
-                request = self._pending.pop(self._active)
+            name, request = taken
             try:
-                self._train_once(self._active, request)
+                self._train_once(name, request)
             except TrainingCancelled:
                 return
             except Exception:
-                log.exception("skill %s: training failed", self._active)
+                log.exception("skill %s: training failed", name)
             finally:
                 with self._wake:
-                    self._active = None
+                    self._active.discard(name)
+                    self._wake.notify_all()  # the skill's next run may start now
+
+    def _take(self) -> tuple[str, _Request] | None:
+        """The oldest queued run of a skill not training now, made active (under `_wake`)."""
+        name = next((n for n in self._pending if n not in self._active), None)
+        if name is None:
+            return None
+        self._active.add(name)
+        return name, self._pending.pop(name)
 
     def _train_once(self, name: str, request: _Request) -> None:
         """Train a queued run under the skill's lease, unless a replica's version covers it."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import threading
 import time
 from pathlib import Path
@@ -21,8 +22,9 @@ from salat_service.cli.bench_retrain import busy_loops
 from salat_service.cli.skills import define_spec
 from salat_service.core.demos import Demonstration
 from salat_service.errors import ConfigError, InputError
+from salat_service.network.server import ServeOptions
 from salat_service.skills.library import SkillLibrary, defined_specs
-from salat_service.skills.retrain import Retrainer
+from salat_service.skills.retrain import DEFAULT_JOBS, Retrainer
 from salat_service.skills.spec import SkillSpec
 from salat_service.store.sqlite import DemoStore
 
@@ -224,6 +226,69 @@ def test_every_event_of_a_run_carries_the_id_its_request_answered(rig) -> None:
     # The end of a run that made a version is an idle status of no run.
     assert [e for _, e in events][-1] == {"event": "training", **library.status("wave").to_dict()}
     assert "run" not in events[-1][1]
+
+
+def test_two_skills_train_at_once_and_one_skill_never_twice(tmp_path: Path) -> None:
+    library = SkillLibrary({}, tmp_path)
+    for name in ("wave", "wipe"):
+        library.define(SkillSpec.from_dict({**TELEOP, "name": name}))
+    both = threading.Event()
+    running: dict[str, str] = {}  # skill -> the run training it now
+    overlaps: list[dict[str, str]] = []  # `running` whenever a run starts
+    twice: list[tuple[str, str, str]] = []  # a skill's run starting while another trains it
+    lock = threading.Lock()
+
+    def watch(skill: str, event: dict) -> None:  # on the run's own training thread
+        if event["event"] != "training":
+            return
+        with lock:
+            starts = event.get("state") == "training" and skill not in running
+            if event.get("state") == "training":
+                if running.setdefault(skill, event["run"]) != event["run"]:
+                    twice.append((skill, running[skill], event["run"]))
+            else:
+                running.pop(skill, None)
+            if starts:
+                overlaps.append(dict(running))
+                if len(running) == 2:
+                    both.set()
+        # The first run to start waits for the other skill's: with one run at a time the
+        # wait times out and the runs never overlap.
+        if starts and len(overlaps) == 1:
+            both.wait(timeout=60)
+
+    library.subscribe(watch)
+    with DemoStore(tmp_path) as store:
+        for name in ("wave", "wipe"):
+            for demo in line_demos(6):
+                store.add_demo(name, demo)
+        retrainer = Retrainer(library, store, spawn=False)  # jobs: DEFAULT_JOBS = 2
+        assert retrainer.jobs == DEFAULT_JOBS == 2
+        first = retrainer.request("wave")["run"]
+        retrainer.request("wipe")
+        retrainer.start(train_untrained=False)
+        try:
+            assert both.wait(timeout=120), overlaps
+            again = retrainer.request("wave")  # waits while wave's first run trains
+            assert again["status"] == "queued" and again["run"] != first
+            deadline = time.monotonic() + 120
+            while library.versions("wave") != [1, 2] or library.versions("wipe") != [1]:
+                assert time.monotonic() < deadline, (library.status("wave"), overlaps)
+                time.sleep(0.02)
+        finally:
+            retrainer.close()
+    assert sorted(overlaps[1]) == ["wave", "wipe"] and len(overlaps) == 3, overlaps
+    assert twice == []
+
+
+@pytest.mark.parametrize("jobs", [0, -1, 1.5, True, "2"])
+def test_a_bad_number_of_training_jobs_is_a_clear_error(tmp_path: Path, jobs: object) -> None:
+    message = re.escape(f"training jobs must be a positive integer, got {jobs!r}")
+    with DemoStore(tmp_path) as store:
+        with pytest.raises(ConfigError, match=message):
+            Retrainer(SkillLibrary({}, tmp_path), store, jobs=jobs)
+    with pytest.raises(ConfigError, match=message):
+        ServeOptions(train_jobs=jobs)  # `salat serve --train-jobs`, before anything opens
 
 
 def test_a_spawned_retrain_at_the_default_priority_completes_beside_busy_processes(rig) -> None:
