@@ -278,12 +278,24 @@ class Retrainer:
                 self._train_once(name, request)
             except TrainingCancelled:
                 return
-            except Exception:
+            except Exception as exc:
                 log.exception("skill %s: training failed", name)
+                self._failed(name, request.run, exc)
             finally:
                 with self._wake:
                     self._active.discard(name)
                     self._wake.notify_all()  # the skill's next run may start now
+
+    def _failed(self, name: str, run: str, exc: Exception) -> None:
+        """Report a run that failed before its fit did (reading its source, the store).
+
+        A failed fit has reported itself (`SkillLibrary.train`); without this, a skill
+        whose source cannot be read would say `queued` for ever.
+        """
+        status = self.library.status(name)
+        if status.run == run and status.state != "failed":
+            error = f"{type(exc).__name__}: {exc}"
+            self.library.report(name, TrainingStatus(state="failed", error=error, run=run))
 
     def _take(self) -> tuple[str, _Request] | None:
         """The oldest queued run of a skill not training now, made active (under `_wake`)."""

@@ -281,6 +281,25 @@ def test_two_skills_train_at_once_and_one_skill_never_twice(tmp_path: Path) -> N
     assert twice == []
 
 
+def test_a_run_whose_source_cannot_be_read_reports_failed_not_queued(tmp_path: Path) -> None:
+    library = SkillLibrary({}, tmp_path)
+    library.define(SkillSpec.from_dict({**LINE, "training": {"source": "synthetic:nowhere"}}))
+    with DemoStore(tmp_path) as store:
+        retrainer = Retrainer(library, store, spawn=False)
+        run = retrainer.request("line")["run"]
+        assert library.status("line").state == "queued"
+        retrainer.start(train_untrained=False)
+        try:
+            deadline = time.monotonic() + 60
+            while library.status("line").state != "failed":
+                assert time.monotonic() < deadline, library.status("line")
+                time.sleep(0.02)
+        finally:
+            retrainer.close()
+    status = library.status("line")
+    assert status.run == run and "no synthetic demonstrator 'nowhere'" in status.error
+
+
 @pytest.mark.parametrize("jobs", [0, -1, 1.5, True, "2"])
 def test_a_bad_number_of_training_jobs_is_a_clear_error(tmp_path: Path, jobs: object) -> None:
     message = re.escape(f"training jobs must be a positive integer, got {jobs!r}")
