@@ -19,10 +19,13 @@ ARGS ?=
 run: $(STAMP)
 	exec $(BIN)/salat serve $(ARGS)
 
+# Test files run on TEST_JOBS worker processes (pytest-xdist), each file on one worker, so
+# that a file's module-scoped servers start once; TEST_JOBS=0 runs them in this process.
+TEST_JOBS ?= 2
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_JOBS) --dist loadfile
 
 format: $(STAMP)
 	$(BIN)/ruff check --fix .
