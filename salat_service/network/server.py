@@ -65,7 +65,14 @@ from .wire import (
 if TYPE_CHECKING:
     from ..store import Store, VersionStore
 
-__all__ = ["Handler", "ServeOptions", "ServerConfig", "SkillServer", "serve"]
+__all__ = [
+    "Handler",
+    "ServeOptions",
+    "ServerConfig",
+    "SkillServer",
+    "declared_queryables",
+    "serve",
+]
 
 log = logging.getLogger(__name__)
 
@@ -165,6 +172,29 @@ class _AnswerCosts:
             del self._seconds[next(iter(self._seconds))]
 
 
+def declared_queryables(
+    keys: Keys, server_id: str, handlers: Mapping[str, Any]
+) -> list[tuple[str, str]]:
+    """`(kind, key expression)` of every queryable a server declares, in declaration order.
+
+    The skills list comes last, on both keys: a client waits for a new server by asking
+    it for the list (`SkillClient.when_ready`), so once the list answers, every other
+    queryable is declared. Those under `<namespace>/skills` are also declared under the
+    server's own prefix (`Keys.on_server`).
+    """
+    skills = keys.skills
+    shared = [("info", keys.info("*")), ("generate", keys.generate("*"))]
+    shared += [(f"handler:{key}", key) for key in handlers]
+    shared.append(("list", skills))
+    own = [
+        (kind, keys.on_server(server_id, key))
+        for kind, key in shared
+        if key == skills or key.startswith(f"{skills}/")
+    ]
+    lists = [q for q in shared + own if q[0] == "list"]
+    return [q for q in shared + own if q[0] != "list"] + lists
+
+
 class SkillServer:
     """Serve a `SkillService` over a Zenoh session.
 
@@ -243,19 +273,7 @@ class SkillServer:
             s = self._session
             if self._on_open is not None:
                 self._on_open(s)
-            queryables = [
-                ("list", self.keys.skills),
-                ("info", self.keys.info("*")),
-                ("generate", self.keys.generate("*")),
-            ]
-            queryables += [(f"handler:{key}", key) for key in self._handlers]
-            skills = self.keys.skills
-            queryables += [  # the same, addressed to this server alone
-                (kind, self.keys.on_server(self.server_id, key))
-                for kind, key in list(queryables)
-                if key == skills or key.startswith(f"{skills}/")
-            ]
-            for kind, key in queryables:
+            for kind, key in declared_queryables(self.keys, self.server_id, self._handlers):
                 self._entities.append(s.declare_queryable(key, self._enqueuer(kind), complete=True))
             self._entities.append(s.liveliness().declare_token(self.keys.server(self.server_id)))
             self.service.library.subscribe(self._publish_event)

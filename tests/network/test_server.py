@@ -23,11 +23,13 @@ from salat_service.errors import ConfigError
 from salat_service.kinematics import load_robot
 from salat_service.network.client import SkillClient
 from salat_service.network.config import session_config
+from salat_service.network.server import declared_queryables
 from salat_service.network.service import SkillService
 from salat_service.network.wire import (
     MAX_STEPS,
     ErrorCode,
     GenerateRequest,
+    Keys,
     WireError,
     encode_array,
     pack,
@@ -74,6 +76,21 @@ def still_answers(client: SkillClient) -> None:
 
 
 # ---------------------------------------------------------------------------- answers
+def test_the_skills_list_is_declared_after_every_other_queryable() -> None:
+    # A client waits for a new server by asking for the list (`SkillClient.when_ready`,
+    # helpers.server.connect): a define asked right after must find its queryable.
+    keys = Keys("salat")
+    handlers = {keys.define("*"): None, keys.train("*"): None, "salat/other/*": None}
+    order = declared_queryables(keys, "s1", handlers)
+    kinds = [kind for kind, _ in order]
+    assert kinds[-2:] == ["list", "list"] and "list" not in kinds[:-2]
+    assert [key for _, key in order[-2:]] == [keys.skills, keys.on_server("s1", keys.skills)]
+    define = f"handler:{keys.define('*')}"
+    assert (define, keys.define("*")) in order
+    assert (define, keys.on_server("s1", keys.define("*"))) in order
+    assert ("handler:salat/other/*", "salat/other/*") in order and len(order) == 11
+
+
 def test_list_and_info(client: SkillClient) -> None:
     skills = {s["name"]: s for s in client.skills()}
     assert skills["line"]["state"] == "ready" and skills["line"]["version"] == 1
