@@ -1,4 +1,4 @@
-"""Retraining while serving: the retrain policy and the one training thread.
+"""Retraining while serving: the retrain policy and the training threads.
 
 A skill learns from its source demonstrations (`[training] source`, e.g. the paper's
 human data; none for `teleop` skills) plus the accepted demonstrations of the demo store
@@ -94,7 +94,7 @@ def check_jobs(jobs: object) -> int:
 
 
 class Retrainer:
-    """The training thread of a serving process, with the retrain policy.
+    """The training threads of a serving process, with the retrain policy.
 
     Args:
         library: The skills and their versions.
@@ -157,7 +157,7 @@ class Retrainer:
             self._threads[-1].start()
 
     def close(self, timeout: float = 0.5) -> None:
-        """Stop: the run in progress is cancelled (`SkillLibrary.close` ends it)."""
+        """Stop: the runs in progress are cancelled (`SkillLibrary.close` ends them)."""
         with self._wake:
             self._stopped = True
             self._wake.notify_all()
