@@ -176,23 +176,34 @@ class Polygon(Shape):
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self._array.min(axis=0), self._array.max(axis=0)
 
-    def _parity_and_distance(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Even-odd inside and distance to the nearest edge of `(M, 2)` points → `(M,)` each."""
+    @cached_property
+    def _edges(self) -> tuple[np.ndarray, ...]:
+        """`(V,)` vertex x and y, edge vectors x and y, and each edge's end y."""
         vx, vy = self._array.T
-        ex, ey = np.roll(vx, -1) - vx, np.roll(vy, -1) - vy  # (V,) edge vectors
+        end_y = np.roll(vy, -1)
+        return vx, vy, np.roll(vx, -1) - vx, end_y - vy, end_y
+
+    def _parity(self, points: np.ndarray) -> np.ndarray:
+        """Even-odd inside of `(M, 2)` points → `(M,)`."""
+        vx, vy, ex, ey, end_y = self._edges
         rx, ry = points[:, 0, None] - vx, points[:, 1, None] - vy  # (M, V) from each vertex
-        t = np.clip((rx * ex + ry * ey) / (ex * ex + ey * ey), 0.0, 1.0)
-        distance = np.hypot(rx - t * ex, ry - t * ey).min(axis=1)
         # The ray from a point towards +x crosses an edge that straddles the point's
         # height where the edge passes to its right: there cross(e, r) has the sign of e_y.
         y = points[:, 1, None]
-        straddles = (vy > y) != (np.roll(vy, -1) > y)
+        straddles = (vy > y) != (end_y > y)
         crosses = straddles & ((ex * ry - ey * rx) * ey > 0)
-        return crosses.sum(axis=1) % 2 == 1, distance
+        return crosses.sum(axis=1) % 2 == 1
+
+    def _edge_distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance of `(M, 2)` points to the nearest edge → `(M,)`."""
+        vx, vy, ex, ey, _ = self._edges
+        rx, ry = points[:, 0, None] - vx, points[:, 1, None] - vy  # (M, V) from each vertex
+        t = np.clip((rx * ex + ry * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+        return np.hypot(rx - t * ex, ry - t * ey).min(axis=1)
 
     def _distance(self, points: np.ndarray) -> np.ndarray:
         flat = points.reshape(-1, 2)
-        inside, distance = self._parity_and_distance(flat)
+        inside, distance = self._parity(flat), self._edge_distance(flat)
         return np.where(inside, -distance, distance).reshape(np.shape(points)[:-1])
 
     def _test(self, points: np.ndarray, margin: float, contained: bool) -> np.ndarray:
@@ -203,12 +214,14 @@ class Polygon(Shape):
         near = (x > lo[0] - margin) & (x < hi[0] + margin) & (y > lo[1] - margin)
         near &= y < hi[1] + margin
         out = np.zeros(points.shape[:-1], dtype=bool)
-        inside, distance = self._parity_and_distance(points[near])
-        out[near] = (
-            (inside | (distance <= BOUNDARY_TOL))
-            if contained
-            else (inside & (distance > BOUNDARY_TOL))
-        )
+        candidates = points[near]
+        inside = self._parity(candidates)
+        # The distance to the edges decides only the points outside (contains: within tol
+        # of an edge) or inside (strictly inside: farther than tol from every edge).
+        ask = ~inside if contained else inside
+        close = np.zeros(len(candidates), dtype=bool)
+        close[ask] = self._edge_distance(candidates[ask]) <= BOUNDARY_TOL
+        out[near] = (inside | close) if contained else (inside & ~close)
         return out
 
     def _strictly_inside(self, points: np.ndarray) -> np.ndarray:
