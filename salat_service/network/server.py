@@ -185,14 +185,9 @@ def declared_queryables(
     skills = keys.skills
     shared = [("info", keys.info("*")), ("generate", keys.generate("*"))]
     shared += [(f"handler:{key}", key) for key in handlers]
-    shared.append(("list", skills))
-    own = [
-        (kind, keys.on_server(server_id, key))
-        for kind, key in shared
-        if key == skills or key.startswith(f"{skills}/")
-    ]
-    lists = [q for q in shared + own if q[0] == "list"]
-    return [q for q in shared + own if q[0] != "list"] + lists
+    under = f"{skills}/"
+    own = [(k, keys.on_server(server_id, key)) for k, key in shared if key.startswith(under)]
+    return [*shared, *own, ("list", skills), ("list", keys.on_server(server_id, skills))]
 
 
 class SkillServer:
