@@ -183,10 +183,14 @@ class Polygon(Shape):
         end_y = np.roll(vy, -1)
         return vx, vy, np.roll(vx, -1) - vx, end_y - vy, end_y
 
-    def _parity(self, points: np.ndarray) -> np.ndarray:
-        """Even-odd inside of `(M, 2)` points → `(M,)`."""
-        vx, vy, ex, ey, end_y = self._edges
-        rx, ry = points[:, 0, None] - vx, points[:, 1, None] - vy  # (M, V) from each vertex
+    def _offsets(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`(M, V)` x and y from each vertex to each of `(M, 2)` points."""
+        vx, vy, *_ = self._edges
+        return points[:, 0, None] - vx, points[:, 1, None] - vy
+
+    def _parity(self, points: np.ndarray, rx: np.ndarray, ry: np.ndarray) -> np.ndarray:
+        """Even-odd inside of `(M, 2)` points (their `_offsets` `rx`, `ry`) → `(M,)`."""
+        _, vy, ex, ey, end_y = self._edges
         # The ray from a point towards +x crosses an edge that straddles the point's
         # height where the edge passes to its right: there cross(e, r) has the sign of e_y.
         y = points[:, 1, None]
@@ -194,16 +198,16 @@ class Polygon(Shape):
         crosses = straddles & ((ex * ry - ey * rx) * ey > 0)
         return crosses.sum(axis=1) % 2 == 1
 
-    def _edge_distance(self, points: np.ndarray) -> np.ndarray:
-        """Distance of `(M, 2)` points to the nearest edge → `(M,)`."""
-        vx, vy, ex, ey, _ = self._edges
-        rx, ry = points[:, 0, None] - vx, points[:, 1, None] - vy  # (M, V) from each vertex
+    def _edge_distance(self, rx: np.ndarray, ry: np.ndarray) -> np.ndarray:
+        """Distance to the nearest edge → `(M,)`, from points' `_offsets` `rx`, `ry`."""
+        _, _, ex, ey, _ = self._edges
         t = np.clip((rx * ex + ry * ey) / (ex * ex + ey * ey), 0.0, 1.0)
         return np.hypot(rx - t * ex, ry - t * ey).min(axis=1)
 
     def _distance(self, points: np.ndarray) -> np.ndarray:
         flat = points.reshape(-1, 2)
-        inside, distance = self._parity(flat), self._edge_distance(flat)
+        rx, ry = self._offsets(flat)
+        inside, distance = self._parity(flat, rx, ry), self._edge_distance(rx, ry)
         return np.where(inside, -distance, distance).reshape(np.shape(points)[:-1])
 
     def _test(self, points: np.ndarray, margin: float, contained: bool) -> np.ndarray:
@@ -215,12 +219,13 @@ class Polygon(Shape):
         near &= y < hi[1] + margin
         out = np.zeros(points.shape[:-1], dtype=bool)
         candidates = points[near]
-        inside = self._parity(candidates)
+        rx, ry = self._offsets(candidates)
+        inside = self._parity(candidates, rx, ry)
         # The distance to the edges decides only the points outside (contains: within tol
         # of an edge) or inside (strictly inside: farther than tol from every edge).
         ask = ~inside if contained else inside
         close = np.zeros(len(candidates), dtype=bool)
-        close[ask] = self._edge_distance(candidates[ask]) <= BOUNDARY_TOL
+        close[ask] = self._edge_distance(rx[ask], ry[ask]) <= BOUNDARY_TOL
         out[near] = (inside | close) if contained else (inside & ~close)
         return out
 
