@@ -67,9 +67,9 @@ def test_ten_new_demonstrations_retrain_the_served_skill_without_a_failed_query(
                 demos = training_demos(SkillSpec.from_dict(tpgmm_spec(50)))[0][40:]
                 # One station, so that the demonstrations get store ids 1..10 in order and
                 # the held-out ones (ids 5 and 10) are always the same two: with stations
-                # in parallel the ids follow the order the sessions end in, and for 7 of 40
+                # in parallel the ids follow the order the sessions end in, and for some
                 # orders (tried in-process) the retrained version is rightly kept aside,
-                # 5-8 % worse on its two held-out demonstrations, so version 2 never comes.
+                # worse on its two held-out demonstrations, so version 2 never comes.
                 results = simulate(
                     SimOptions(SKILL, connect=(endpoint,), sessions=10, parallel=1, duration=1.0),
                     demos,
