@@ -325,6 +325,24 @@ def test_import_checks_the_hash_and_keeps_a_conflicting_file_aside(tmp_path: Pat
     assert reloaded.version == 1 and reloaded.meta["sha256"] == theirs.meta["sha256"]
 
 
+def see_each_other(servers: list[Any], wait: float = 120.0) -> None:
+    """Wait until every server's session sees every server's liveliness token.
+
+    A server declares its token after its queryables, so a session that sees the token
+    reaches them too.
+    """
+    tokens = {KEYS.server(s.server_id) for s in servers}
+    deadline = time.monotonic() + wait
+    for server in servers:
+        while True:
+            replies = server.session.liveliness().get(KEYS.server("*"), timeout=5)
+            seen = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+            if tokens <= seen:
+                break
+            assert time.monotonic() < deadline, (server.server_id, seen)
+            time.sleep(0.05)
+
+
 def test_replicas_that_trained_at_once_converge_on_the_larger_hash(tmp_path: Path) -> None:
     from salat_service.network.replication import Replicator
     from salat_service.network.server import ServerConfig, SkillServer
@@ -351,6 +369,7 @@ def test_replicas_that_trained_at_once_converge_on_the_larger_hash(tmp_path: Pat
             replicators.append(replicator)
         shas = [lib.current(SKILL).meta["sha256"] for lib in libraries]
         assert shas[0] != shas[1]
+        see_each_other(servers)  # else a catch-up may ask before the other's queryable is seen
         # Each catches up with the other: the same epoch, so the larger hash wins on both.
         for replicator, server in zip(replicators, servers, strict=True):
             replicator.start(server.session)
