@@ -42,7 +42,13 @@ from ..errors import ConfigError, DatasetError, InputError, choices
 from ..models import MODEL_KINDS, SkillModel, make_model, seed_setting
 from ..skills.checkers import resolve_checker, success_rate
 from ..skills.spec import CheckSpec, SkillSpec, default_skills_dir, load_skill
-from ..skills.verified import BudgetCaps, generate_verified, one_torch_thread, query_check
+from ..skills.verified import (
+    BudgetCaps,
+    generate_verified,
+    one_torch_thread,
+    query_check,
+    warm_draws,
+)
 from ..tasks.dataset import QUERIES_FILE, default_data_root, load_demo_folder, load_paper_dataset
 from ..tasks.dataset import load_queries as load_query_file
 from ..tasks.synthetic import synthesize
@@ -318,12 +324,14 @@ def _answer_verified(
     """Answer each query as the service's `verified` mode does without a robot.
 
     Every query is seeded with the run's seed, as a server's requests all are by default
-    (so the model's kept draws serve them all); the budget is the configuration's, by
-    default the service's.
+    (so the model's kept draws serve them all), and those draws are made first, as a
+    server makes them before a version serves (`warm_draws`); the budget is the
+    configuration's, by default the service's.
     """
     spec = _shipped(exp)
     budget = BudgetCaps().budget(cfg.max_candidates, cfg.max_compute_ms)
     one_torch_thread()  # as a server's workers compute
+    warm_draws(model, seed=seed, candidates=budget.max_candidates)
     found = np.full((len(queries), exp.n_steps, exp.task.dim), np.nan)
     records = []
     for i, row in enumerate(queries):

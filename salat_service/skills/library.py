@@ -38,6 +38,7 @@ from .training import (
     train_skill,
     train_spawned,
 )
+from .verified import warm_draws
 from .versions import MODELS_DIR, ModelVersion, default_data_dir, model_file
 
 __all__ = ["NotTrainedError", "SkillLibrary", "UnknownSkillError", "defined_specs"]
@@ -454,6 +455,7 @@ class SkillLibrary:
 
         The store says it is current already (what a restart, or another replica, serves).
         """
+        self._ready(mv)
         self._current[mv.skill] = mv
         self._emit(
             mv.skill,
@@ -465,6 +467,15 @@ class SkillLibrary:
                 **(outcome or {}),
             },
         )
+
+    def _ready(self, mv: ModelVersion) -> None:
+        """Prepare a version to answer its first queries as quickly as the later ones.
+
+        A skill with a check answers in mode `verified` by default: its model draws the
+        default search's sample batches now (`warm_draws`), not on its first requests.
+        """
+        if self._specs[mv.skill].check is not None:
+            warm_draws(mv.model)
 
     # ------------------------------------------------------------------ events
     def subscribe(self, listener: Callable[[str, dict[str, Any]], None]) -> None:
@@ -509,7 +520,9 @@ class SkillLibrary:
             self.records(name)  # what `info` answers while a database is down
             version = self.version_store.current(name)
             if version is not None:
-                self._current[name] = self._load(self.version_store.version(name, version))
+                mv = self._load(self.version_store.version(name, version))
+                self._ready(mv)
+                self._current[name] = mv
         except (ConfigError, ModelFormatError, OSError, StoreUnavailableError) as exc:
             log.warning("skill %s: stored model not loaded: %s", name, exc)
             self._status[name] = TrainingStatus(state="failed", error=f"cannot load: {exc}")

@@ -8,8 +8,8 @@ Candidates come in order: the model's mean first, then latent samples drawn `BAT
 forward pass, each batch in order of prior likelihood where the model gives it
 (`Generation.log_prior`; in draw order otherwise). Checks run in order of cost:
 
-1. the skill-space check (the skill's declared scene or checker, vectorised over
-   `CHECK_BATCH` candidates at a time);
+1. the skill-space check (the skill's declared scene or checker), vectorised over groups
+   of candidates that grow 1, 2, 4, ... up to `CHECK_BATCH` over the search;
 2. only for a candidate that passes it, and only when a robot is named: IK and the robot
    check (`robot_check.RobotCheck`: limits, self- and scene collision), which stop at the
    first failing waypoint.
@@ -53,14 +53,15 @@ __all__ = [
     "generate_verified",
     "one_torch_thread",
     "query_check",
+    "warm_draws",
 ]
 
 # Latent samples per forward pass: one pass of 64 costs about as much as one of 1.
 BATCH = 64
-# Most candidates skill-checked at once: the check is vectorised, yet a batch whose first
-# candidates pass should not pay for checking all 64 (the check costs about as much per
-# trajectory for 1 as for 64; a forward pass of 64 about twice one of 1).
-CHECK_BATCH = 16
+# Most candidates skill-checked at once. The check is vectorised: a call has a fixed cost
+# of several trajectories' checks, so groups grow while candidates keep failing, yet a
+# search whose first candidates pass pays for few checks.
+CHECK_BATCH = BATCH
 # Why a search ended without a verified candidate.
 STOPS = ("max_candidates", "max_compute_ms", "mean_only")
 
@@ -237,9 +238,6 @@ def query_check(
         return SkillCheck(details, check.kind, (check.kind,), described)
     A, b = scene.task.frames_from_params(row[None])
 
-    def frames(n: int) -> tuple[np.ndarray, np.ndarray]:
-        return np.repeat(A, n, axis=0), np.repeat(b, n, axis=0)
-
     conditions = (
         "finite",
         *(f"clear_{o.name}" for o in scene.obstacles),
@@ -250,11 +248,13 @@ def query_check(
         ),
     )
     return SkillCheck(
-        lambda x: scene.check(x, *frames(len(x))),
+        scene.check_at(A, b),
         check.criterion,
         conditions,
         described,
-        depth=lambda x: scene.penetration(x, *frames(len(x))).max(axis=1),
+        depth=lambda x: scene.penetration(
+            x, np.repeat(A, len(x), axis=0), np.repeat(b, len(x), axis=0)
+        ).max(axis=1),
     )
 
 
@@ -384,9 +384,14 @@ class _Search:
         self.robot_checks = 0
         self.ik_iterations = 0
         self.failures: dict[str, Counter] = {"skill": Counter(), "robot": Counter()}
+        # The closest robot-stage miss (closer than any skill-stage one), and the
+        # skill-stage misses failing fewest conditions: their depths, which rank them,
+        # are measured only if the search ends without a verified candidate.
         self.closest: Candidate | None = None
+        self.near: list[Candidate] = []
         self.found: Candidate | None = None
         self.stopped = ""
+        self.group = 1
 
     def out_of_time(self) -> bool:
         """Whether the compute budget is spent; the mean is examined whatever the budget."""
@@ -400,17 +405,16 @@ class _Search:
     def examine(self, trajectories: np.ndarray, attention: np.ndarray | None) -> bool:
         """Check candidates `(S, T, D)` in order; True once one passes every check.
 
-        They are skill-checked in groups of 1, 2, 4, ... up to `CHECK_BATCH`: a batch
-        whose first candidates pass pays for few checks, one whose candidates fail for
-        few calls.
+        They are skill-checked in groups of 1, 2, 4, ... up to `CHECK_BATCH`, growing
+        across calls: a search whose first candidates pass pays for few checks, one
+        whose candidates fail for few calls.
         """
-        start, size = 0, 1
+        start = 0
         while start < len(trajectories):
             if self.out_of_time():
                 return False
-            group = trajectories[start : start + size][: self.left()]
+            group = trajectories[start : start + self.group][: self.left()]
             passed, failed = self.check(group)
-            misses = []
             done = False
             for i in range(len(group)):
                 self.examined += 1
@@ -418,17 +422,16 @@ class _Search:
                 candidate = Candidate(self.examined - 1, group[i], att)
                 if not passed[i]:
                     self.failures["skill"].update(failed[i])
-                    misses.append(dataclasses.replace(candidate, stage="skill", failed=failed[i]))
+                    self._keep_near(dataclasses.replace(candidate, stage="skill", failed=failed[i]))
                 elif self._robot_passes(candidate) or self.stopped:
                     done = True
                     break
-            self._keep_closest(misses)
             if done:
                 return self.found is not None
             if self.left() <= 0:
                 self.stopped = "max_candidates"
                 return False
-            start, size = start + len(group), min(2 * size, CHECK_BATCH)
+            start, self.group = start + len(group), min(2 * self.group, CHECK_BATCH)
         return False
 
     def _robot_passes(self, candidate: Candidate) -> bool:
@@ -451,32 +454,29 @@ class _Search:
             self.stopped = "max_compute_ms"  # not a verdict on the candidate: not counted
         else:
             self.failures["robot"][outcome.reason] += 1
-        self._keep_closest([checked])
+        if self.closest is None or checked.closeness() < self.closest.closeness():
+            self.closest = checked
         return False
 
-    def _keep_closest(self, misses: list[Candidate]) -> None:
-        """Keep the closest of `misses` and the closest so far (depths only where needed)."""
-        if not misses:
-            return
-        fewest = min(len(m.failed) for m in misses)
-        best = self.closest
-        if best is not None and best.stage == "robot" and misses[0].stage == "skill":
-            return  # a candidate that passed the skill-space check is closer
-        if best is not None and best.stage == "skill" and len(best.failed) < fewest:
-            return
-        near = [m for m in misses if len(m.failed) == fewest]
-        if near[0].stage == "skill":
-            depths = self.check.depth(np.stack([m.trajectory for m in near]))
-            near = [
-                dataclasses.replace(m, depth=float(d)) for m, d in zip(near, depths, strict=True)
-            ]
-        pool = near if best is None else [best, *near]
-        self.closest = min(pool, key=Candidate.closeness)
+    def _keep_near(self, miss: Candidate) -> None:
+        if not self.near or len(miss.failed) < len(self.near[0].failed):
+            self.near = [miss]
+        elif len(miss.failed) == len(self.near[0].failed):
+            self.near.append(miss)
+
+    def _closest(self) -> Candidate:
+        """The closest miss: the robot-stage one, else the shallowest of the nearest."""
+        if self.closest is not None:
+            return self.closest
+        depths = self.check.depth(np.stack([m.trajectory for m in self.near]))
+        near = [
+            dataclasses.replace(m, depth=float(d)) for m, d in zip(self.near, depths, strict=True)
+        ]
+        return min(near, key=Candidate.closeness)
 
     def result(self) -> VerifiedResult:
         found = self.found
-        answer = found if found is not None else self.closest
-        assert answer is not None  # the mean is always examined
+        answer = found if found is not None else self._closest()
         return VerifiedResult(
             verified=found is not None,
             candidate=answer,
@@ -568,6 +568,29 @@ def generate_verified(
         if search.examine(draws, att):
             break
     return search.result()
+
+
+def warm_draws(
+    model: SkillModel, *, seed: int = 0, candidates: int = BudgetCaps.default_candidates
+) -> None:
+    """Draw now the sample batches that a verified search seeded `seed` asks for first.
+
+    A sampling model keeps its draws per seed and batch size (`SALaT`'s inverse flows
+    cost most of a sampled generation: about 30 ms a batch of `BATCH`), and they do not
+    depend on the query; drawn here, with any frames, they are not paid for by the first
+    requests. A model that only generates its mean has nothing to draw.
+
+    Args:
+        model: The fitted model.
+        seed: The requests' seed (the wire's default is 0).
+        candidates: The search's candidates, the mean included: its batches are drawn.
+    """
+    if not can_sample(model):
+        return
+    k, d = model.n_frames_, model.dim_
+    A, b = np.broadcast_to(np.eye(d), (1, k, d, d)), np.zeros((1, k, d))
+    for batch in range(math.ceil((candidates - 1) / BATCH)):
+        model.sample(A, b, BATCH, seed=_batch_seed(seed, batch))
 
 
 def _by_likelihood(log_prior: np.ndarray | None, n: int) -> np.ndarray:

@@ -6,6 +6,7 @@ import pytest
 
 from salat_service.core.frames import TaskSpec
 from salat_service.core.scene import BOUNDARY_TOL, CHECK_POINTS, Placed, Scene, resample_by_index
+from salat_service.core.scene.constraints import PassesThrough
 from salat_service.core.scene.shapes import (
     Box,
     Cylinder,
@@ -100,6 +101,31 @@ def test_cylinder_and_plane() -> None:
     np.testing.assert_allclose(table.signed_distance(pts), [0.1, 0.0, -0.25])
     np.testing.assert_allclose(table.penetration(pts), [0.0, 0.0, 0.25])
     assert table.strictly_inside(pts).tolist() == [False, False, True]
+
+
+def test_polygon_cover_leaves_out_the_slot() -> None:
+    lower, upper = Polygon(tuple(map(tuple, U))).cover()
+    boxes = sorted(zip(lower.tolist(), upper.tolist(), strict=True))
+    # The back wall and the two arms; the slot between the arms is in no box.
+    assert boxes == [
+        ([-1.6, -1.5], [-0.8, 1.5]),
+        ([-0.8, -1.5], [2.4, -0.9]),
+        ([-0.8, 0.9], [2.4, 1.5]),
+    ]
+
+
+def test_polygon_cover_holds_every_point_it_contains() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        # A star-shaped polygon: simple, often with several stretches per slab.
+        angle = np.sort(rng.uniform(0, 2 * PI, 9))
+        radius = rng.uniform(0.3, 2.0, 9)
+        poly = Polygon(tuple(zip(radius * np.cos(angle), radius * np.sin(angle), strict=True)))
+        pts = rng.uniform(-2.1, 2.1, (4000, 2))
+        lower, upper = poly.cover()
+        covered = ((pts[:, None] >= lower) & (pts[:, None] <= upper)).all(axis=-1).any(axis=1)
+        assert not (poly.contains(pts) & ~covered).any()
+        assert covered.mean() < 1.0  # tighter than the square around it
 
 
 @pytest.mark.parametrize(
@@ -274,6 +300,88 @@ def test_batches_are_scored_alike() -> None:
     rows = np.array(ROWS * len(trajs))
     np.testing.assert_array_equal(SCENE.check_rows(trajs, rows)["paper"], d["paper"])
     assert SCENE.checker("paper")(trajs, rows).tolist() == d["paper"].tolist()
+
+
+SHAPES_ALL = [
+    Polygon(tuple(map(tuple, U))),
+    Disc((0.0, 0.0), 1.0),
+    Segment((0.0, 0.0), (1.0, 1.0), 0.5),
+    Box((0.0, 0.0), (1.0, 1.0)),
+    Box((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)),
+    Sphere((0.0, 0.0, 0.0), 1.0),
+    Cylinder((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.5),
+    Plane((0.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+]
+
+
+def _one_shape_scene(shape) -> tuple[Scene, TaskSpec, str]:
+    """The shape as an obstacle and as a region passed through, in a rotated frame."""
+    task, frame = (TASK_2D, "start") if shape.dim == 2 else (TASK_3D, "source")
+    scene = Scene(
+        task,
+        obstacles=(Placed("thing", shape, frame),),
+        regions=(Placed("zone", shape, frame),),
+        constraints=(PassesThrough("zone"),),
+    )
+    return scene, task, frame
+
+
+@pytest.mark.parametrize("shape", SHAPES_ALL, ids=lambda s: f"{s.kind}{s.dim}d")
+def test_every_check_point_is_tested(shape) -> None:
+    """The check computes only the check points near a shape: the verdicts of all of them."""
+    scene, task, frame = _one_shape_scene(shape)
+    rng = np.random.default_rng(3)
+    n = 60
+    rows = np.column_stack([rng.uniform(-1, 1, (n, 2)), rng.uniform(-PI, PI, n)])
+    rows = np.column_stack([rows, np.zeros((n, task.width - 3))])
+    A, b = task.frames_from_params(rows)
+    k = task.names.index(frame)
+    # Short wandering paths around the shape (in its frame), some crossing it.
+    local = np.cumsum(rng.normal(scale=0.6, size=(n, 30, shape.dim)), axis=1)
+    local += rng.uniform(-2.5, 2.5, (n, 1, shape.dim))
+    traj = np.einsum("nij,ntj->nti", A[:, k], local) + b[:, None, k]
+    d = scene.check(traj, A, b)
+    points = np.einsum("npi,nij->npj", resample_by_index(traj) - b[:, None, k], A[:, k])
+    np.testing.assert_array_equal(d["clear_thing"], ~shape.strictly_inside(points).any(axis=1))
+    np.testing.assert_array_equal(d["passes_through_zone"], shape.contains(points).any(axis=1))
+    assert 0 < d["clear_thing"].sum() < n  # some paths hit it, some do not
+
+
+def test_points_on_a_shape_bound_are_tested() -> None:
+    """A path that only touches a region at its bound, or within the polygon tolerance."""
+    box = Scene(
+        TASK_2D,
+        regions=(Placed("zone", Box((0.0, 0.0), (1.0, 1.0))),),
+        constraints=(PassesThrough("zone"),),
+    )
+    polygon = Scene(
+        TASK_2D,
+        regions=(Placed("zone", Polygon(((0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)))),),
+        constraints=(PassesThrough("zone"),),
+    )
+    A, b = frames([[0.0] * 6] * 3)
+    touch = BOUNDARY_TOL / 2
+    trajs = np.array(
+        [
+            [[1.0, 0.5], [3.0, 0.5]],  # from the upper x face outwards
+            [[1.0 + touch, 0.5], [3.0, 0.5]],  # just outside it, within the tolerance
+            [[1.0 + 2 * BOUNDARY_TOL, 0.5], [3.0, 0.5]],  # beyond the tolerance
+        ]
+    )
+    assert box.check(trajs, A, b)["passes_through_zone"].tolist() == [True, False, False]
+    assert polygon.check(trajs, A, b)["passes_through_zone"].tolist() == [True, True, False]
+
+
+def test_a_point_no_check_point_uses_does_not_count() -> None:
+    def used(i: int) -> bool:
+        probe = np.where(np.arange(5000) == i, np.nan, 0.0)[None, :, None]
+        return not np.isfinite(resample_by_index(probe)).all()
+
+    assert not used(2) and used(5)  # 1000 check points of 5000: point 2 is skipped
+    for i, finite in ((2, True), (5, False)):
+        traj = np.stack([np.linspace(0, 10, 5000), np.zeros(5000)], axis=1)[None]
+        traj[0, i] = np.nan
+        assert SCENE.check(traj, *frames(ROWS))["finite"].tolist() == [finite]
 
 
 def test_resample_by_index_keeps_the_ends() -> None:

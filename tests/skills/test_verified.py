@@ -10,12 +10,14 @@ from salat_service.core import docker
 from salat_service.core.queries import sample_queries
 from salat_service.errors import ConfigError, InputError
 from salat_service.kinematics import collision_model, load_robot, verify_trajectory
-from salat_service.models import SkillModel
+from salat_service.models import SkillModel, load_model_bytes, model_bytes
+from salat_service.skills.library import SkillLibrary
 from salat_service.skills.robot_check import CHUNK, RobotCheck, scene_obstacles
 from salat_service.skills.sources import training_demos
 from salat_service.skills.spec import SkillSpec
 from salat_service.skills.training import train_skill
 from salat_service.skills.verified import (
+    BATCH,
     STOPS,
     BudgetCaps,
     SkillCheck,
@@ -23,6 +25,7 @@ from salat_service.skills.verified import (
     generate_verified,
     one_torch_thread,
     query_check,
+    warm_draws,
 )
 
 CAPS = BudgetCaps()
@@ -127,13 +130,50 @@ def test_candidates_come_mean_first_then_most_likely_draws(docker_skill) -> None
     assert result.failures == {"skill": {"never": 20}}
     assert result.candidate.index == 0  # every miss alike: the earliest is the closest
     examined = np.concatenate(seen)
-    assert [len(x) for x in seen] == [1, 1, 2, 4, 8, 4]  # checked in growing groups
+    # Checked in groups growing over the search, the mean included: 1, 2, 4, 8, the rest.
+    assert [len(x) for x in seen] == [1, 2, 4, 8, 5]
     np.testing.assert_array_equal(examined[0], model.generate(A, b).trajectories[0])
     # Then the batch's draws, most likely first.
     draws = model.sample(A, b, 19, seed=_batch_seed(7, 0))
     order = np.argsort(-draws.log_prior[0], kind="stable")
     assert not np.array_equal(order, np.arange(19))
     np.testing.assert_array_equal(examined[1:], draws.trajectories[0][order])
+
+
+def _count_inverse_flows(model, monkeypatch) -> list[int]:
+    """The batch sizes the model's inverse flows are asked for from now on."""
+    calls: list[int] = []
+    inverse = model.flow_.inverse
+    monkeypatch.setattr(model.flow_, "inverse", lambda z: calls.append(len(z)) or inverse(z))
+    return calls
+
+
+def test_warm_draws_spare_a_search_its_inverse_flows(docker_skill, monkeypatch) -> None:
+    spec, model = docker_skill
+    _, A, b = query(spec, sample_queries("docker", "test", 1, seed=3)[0])
+    never = SkillCheck(
+        lambda x: {"never": np.zeros(len(x), bool)}, "never", ("never",), {"check": "never"}
+    )
+    calls = _count_inverse_flows(model, monkeypatch)
+    warm_draws(model, seed=4321, candidates=1 + 2 * BATCH)
+    assert calls == [BATCH, BATCH]
+    generate_verified(model, A, b, never, budget=CAPS.budget(1 + 2 * BATCH, None), seed=4321)
+    assert calls == [BATCH, BATCH]  # both batches were drawn already
+    generate_verified(model, A, b, never, budget=CAPS.budget(1 + 3 * BATCH, None), seed=4321)
+    assert calls == [BATCH] * 3  # the third was not
+
+
+def test_a_served_version_has_its_draws_made(docker_skill, monkeypatch, tmp_path) -> None:
+    spec, trained = docker_skill
+    model = load_model_bytes(model_bytes(trained), "a copy")  # one that has drawn nothing
+    calls = _count_inverse_flows(model, monkeypatch)
+    SkillLibrary({spec.name: spec}, tmp_path).add_version(spec.name, model)
+    batches = (CAPS.default_candidates - 1) // BATCH
+    assert calls == [BATCH] * batches  # the default search's, for seed 0
+    calls.clear()
+    _, A, b = query(spec, sample_queries("docker", "test", 1, seed=3)[0])
+    model.sample(A, b, BATCH, seed=_batch_seed(0, batches - 1))
+    assert calls == []
 
 
 def test_no_valid_trajectory_when_the_goal_lies_inside_the_obstacle(obstacle_skill) -> None:

@@ -47,16 +47,22 @@ __all__ = [
 
 
 class View(Protocol):
-    """The points of a batch of trajectories as the constraints need them."""
+    """The P check points of each of N trajectories, as the constraints need them."""
 
-    def frame_points(self, frame: str | None) -> np.ndarray:
-        """`(N, P, D)` points in a frame (`None`: skill space) [unit]."""
+    def at(self, frame: str | None, index: int | np.ndarray) -> np.ndarray:
+        """`(N, D)` one point per trajectory, `index` (an int or `(N,)` ints) [unit].
+
+        In a frame of the skill; `None`: skill space.
+        """
+
+    def where(self, frame: str | None, mask: np.ndarray) -> np.ndarray:
+        """`(M, D)` the points where `mask: (N, P)` holds, row by row, in a frame [unit]."""
 
     def region_shape(self, region: str) -> Shape:
         """The region's shape."""
 
-    def region_points(self, region: str) -> np.ndarray:
-        """`(N, P, D)` points in the region's frame [unit]."""
+    def region_frame(self, region: str) -> str | None:
+        """The frame the region is attached to (`None`: skill space)."""
 
     def inside(self, region: str) -> np.ndarray:
         """`(N, P)` whether each point lies in the region."""
@@ -101,7 +107,7 @@ class StartWithin(Constraint):
     _index: ClassVar[int] = 0
 
     def _evaluate(self, view: View) -> np.ndarray:
-        return norm(view.frame_points(self.frame)[:, self._index]) < self.distance
+        return norm(view.at(self.frame, self._index)) < self.distance
 
 
 @dataclass(frozen=True)
@@ -123,7 +129,7 @@ class StartsInside(Constraint):
 
     def _evaluate(self, view: View) -> np.ndarray:
         # One point each: testing it alone spares the region test of the whole path.
-        points = view.region_points(self.region)[:, self._index]
+        points = view.at(view.region_frame(self.region), self._index)
         return view.region_shape(self.region).contains(points)
 
 
@@ -174,10 +180,10 @@ class Enters(Constraint):
 
     def _evaluate(self, view: View) -> np.ndarray:
         inside = view.inside(self.region)
-        n, p = inside.shape
+        p = inside.shape[1]
         outside = ~inside
         last_out = p - 1 - outside[:, ::-1].argmax(axis=1)
-        came_from = view.region_points(self.region)[np.arange(n), last_out, self.axis]
+        came_from = view.at(view.region_frame(self.region), last_out)[:, self.axis]
         lower, upper = view.region_shape(self.region).bounds()
         if self.along[0] == "+":
             beyond = came_from < lower[self.axis]
@@ -207,18 +213,18 @@ class Traverses(Constraint):
 
     def _evaluate(self, view: View) -> np.ndarray:
         inside = view.inside(self.region)
-        coord = view.region_points(self.region)[..., AXES.index(self.axis)]
         n, p = inside.shape
         # A False column after every trajectory: no run continues into the next one.
         flat = np.concatenate([inside, np.zeros((n, 1), bool)], axis=1).ravel()
         starts = flat & ~np.concatenate([[False], flat[:-1]])
         if not starts.any():
             return np.zeros(n, bool)
-        run = np.cumsum(starts) - 1
-        coord = np.concatenate([coord, np.zeros((n, 1))], axis=1).ravel()
+        # The run of each point inside, and its coordinate, in the same row-major order.
+        run = (np.cumsum(starts) - 1)[flat]
+        coord = view.where(view.region_frame(self.region), inside)[:, AXES.index(self.axis)]
         n_runs = int(starts.sum())
-        low = np.bincount(run[flat & (coord < self.reach[0])], minlength=n_runs) > 0
-        high = np.bincount(run[flat & (coord > self.reach[1])], minlength=n_runs) > 0
+        low = np.bincount(run[coord < self.reach[0]], minlength=n_runs) > 0
+        high = np.bincount(run[coord > self.reach[1]], minlength=n_runs) > 0
         owner = np.flatnonzero(starts) // (p + 1)
         through = np.zeros(n, bool)
         through[owner[low & high]] = True

@@ -29,6 +29,7 @@ clear of every obstacle, and the endpoint constraints (`start_within`, `goal_wit
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -39,7 +40,7 @@ from ...errors import ConfigError, InputError, choices
 from ..frames import TaskSpec, check_frames
 from ..limits import NAME_PATTERN
 from .constraints import Constraint, Enters, constraint_from_mapping
-from .shapes import Shape, shape_from_mapping
+from .shapes import BOUNDARY_TOL, Shape, shape_from_mapping
 
 __all__ = ["CHECK_POINTS", "CRITERIA", "Placed", "Scene", "resample_by_index"]
 
@@ -47,6 +48,11 @@ CHECK_POINTS = 1000
 CRITERIA = ("paper", "strict")
 # Trajectories scored at once: bounds the (batch, CHECK_POINTS, ...) temporaries.
 _BATCH = 256
+# Relative rounding of a check point's frame coordinates against its segment's ends' (a
+# few ulp of the largest coordinate; this is ten million times that).
+_ROUNDING = 1e-8
+# Points below this magnitude interpolate to finite points; others are resampled to see.
+_HUGE = 1e300
 _SECTIONS = ("obstacles", "regions", "constraints")
 _RESERVED = ("finite", *CRITERIA)
 
@@ -107,34 +113,140 @@ class Placed:
         return {**out, **self.shape.to_dict()}
 
 
-class _View:
-    """The points of one batch in every frame and regions, computed once when first asked."""
+@functools.lru_cache(maxsize=64)
+def _layout(t: int, n_points: int) -> tuple[np.ndarray, ...]:
+    """Where `resample_by_index` takes `n_points` check points from T input points.
 
-    def __init__(self, scene: Scene, points: np.ndarray, A: np.ndarray, b: np.ndarray) -> None:
-        self._points, self._A, self._b = points, A, b
+    Returns:
+        `(P,)` the segment `lo` of each check point and its weight `w` (the point is
+        `x[lo] (1 - w) + x[lo + 1] w`), and `(T - 1,)` per segment its number of check
+        points and its first one.
+    """
+    index = np.linspace(0.0, t - 1, n_points)
+    lo = np.minimum(index.astype(int), t - 2)
+    count = np.bincount(lo, minlength=t - 1)
+    out = (lo, index - lo, count, np.cumsum(count) - count)
+    for a in out:
+        a.flags.writeable = False  # shared by every view
+    return out
+
+
+class _View:
+    """The check points of one batch, computed only where a test needs them.
+
+    The check points are `resample_by_index`'s: point k lies on the segment from input
+    point `lo[k]` to `lo[k] + 1`, so in any frame its coordinates lie in the box spanned
+    by that segment's ends there, up to rounding (`margin` covers it, and the shapes'
+    boundary tolerance). A shape is tested only at the points whose segment box meets a
+    box of the shape's cover (`Shape.cover`; most of a path is far from any one shape),
+    and those points are computed with `resample_by_index`'s and `_to_frame`'s
+    arithmetic, the same coordinates to the bit: the verdicts are those of testing every
+    point.
+
+    Args:
+        scene: The scene, for its frames and regions.
+        trajectories: `(N, T, D)` finite input points [unit].
+        A: `(N, K, D, D)` the frames' rotations, or `(1, K, D, D)` shared by all.
+        b: `(N, K, D)` the frames' origins, or `(1, K, D)` [unit].
+        n_points: Check points per trajectory.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        trajectories: np.ndarray,
+        A: np.ndarray,
+        b: np.ndarray,
+        n_points: int = CHECK_POINTS,
+    ) -> None:
+        n, t, d = trajectories.shape
+        self._traj, self._A, self._b = trajectories, A, b
+        self._flat = trajectories.reshape(n * t, d)
+        self._lo, self._w, self._count, self._first = _layout(t, n_points)
+        self.shape = (n, n_points)
+        scale = max(np.abs(trajectories).max(initial=0.0), np.abs(b).max(initial=0.0))
+        self._margin = _ROUNDING * (1.0 + scale) + 10 * BOUNDARY_TOL
         self._frames = {name: k for k, name in enumerate(scene.task.names)}
         self._regions = {r.name: r for r in scene.regions}
-        self._local: dict[str, np.ndarray] = {}
+        self._boxes: dict[str | None, tuple[np.ndarray, np.ndarray]] = {}
         self._inside: dict[str, np.ndarray] = {}
+        self._at: dict[tuple[str | None, int], np.ndarray] = {}
 
-    def frame_points(self, frame: str | None) -> np.ndarray:
-        if frame is None:
-            return self._points
-        if frame not in self._local:
-            k = self._frames[frame]
-            self._local[frame] = _to_frame(self._points, self._A[:, k], self._b[:, k])
-        return self._local[frame]
+    def at(self, frame: str | None, index: int | np.ndarray) -> np.ndarray:
+        """`(N, D)` one check point per trajectory, `index` (an int or `(N,)` ints) [unit]."""
+        n, p = self.shape
+        if not isinstance(index, int):
+            return self._points(frame, np.arange(n), np.asarray(index) % p)
+        if (frame, index) not in self._at:  # the endpoints, asked by several constraints
+            self._at[frame, index] = self._points(frame, np.arange(n), np.full(n, index % p))
+        return self._at[frame, index]
+
+    def where(self, frame: str | None, mask: np.ndarray) -> np.ndarray:
+        """`(M, D)` the check points where `mask: (N, P)` holds, row by row [unit]."""
+        return self._points(frame, *np.nonzero(mask))
+
+    def test(self, placed: Placed, test: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        """`(N, P)` a shape's pointwise `test`, False at points away from its bounds.
+
+        `test` must be False outside the shape's cover (inflated by the boundary
+        tolerance), as `strictly_inside` and `contains` are.
+        """
+        rows, cols = self._near(placed)
+        out = np.zeros(self.shape, dtype=bool)
+        if len(rows):
+            out[rows, cols] = test(self._points(placed.frame, rows, cols))
+        return out
 
     def region_shape(self, region: str) -> Shape:
         return self._regions[region].shape
 
-    def region_points(self, region: str) -> np.ndarray:
-        return self.frame_points(self._regions[region].frame)
+    def region_frame(self, region: str) -> str | None:
+        return self._regions[region].frame
 
     def inside(self, region: str) -> np.ndarray:
         if region not in self._inside:
-            self._inside[region] = self.region_shape(region).contains(self.region_points(region))
+            placed = self._regions[region]
+            self._inside[region] = self.test(placed, placed.shape.contains)
         return self._inside[region]
+
+    def _points(self, frame: str | None, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        at = rows * self._traj.shape[1] + self._lo[cols]
+        w = self._w[cols, None]
+        points = self._flat[at] * (1 - w) + self._flat[at + 1] * w
+        if frame is None:
+            return points
+        k = self._frames[frame]
+        at_rows = slice(None) if len(self._A) == 1 else rows  # one placement: nothing to gather
+        return _to_frame(points[:, None], self._A[at_rows, k], self._b[at_rows, k])[:, 0]
+
+    def _near(self, placed: Placed) -> tuple[np.ndarray, np.ndarray]:
+        """The check points whose segment box meets a box of the shape's cover, row by row.
+
+        Returns:
+            `(M,)` trajectory and `(M,)` check point indices.
+        """
+        low, high = self._segment_boxes(placed.frame)
+        lower, upper = placed.shape.cover()
+        m = self._margin
+        meets = np.zeros(low.shape[:2], dtype=bool)
+        for box_low, box_high in zip(lower - m, upper + m, strict=True):
+            meets |= ((high > box_low) & (low < box_high)).all(axis=-1)
+        rows, segments = np.nonzero(meets & (self._count > 0))
+        count = self._count[segments]
+        # Each segment's points in order: its first point plus 0, 1, ..., count - 1.
+        shift = np.repeat(self._first[segments] - (np.cumsum(count) - count), count)
+        return np.repeat(rows, count), np.arange(len(shift)) + shift
+
+    def _segment_boxes(self, frame: str | None) -> tuple[np.ndarray, np.ndarray]:
+        """`(N, T - 1, D)` lower and upper corners of each segment in a frame."""
+        if frame not in self._boxes:
+            ends = self._traj
+            if frame is not None:
+                k = self._frames[frame]
+                ends = _to_frame(ends, self._A[:, k], self._b[:, k])
+            first, second = ends[:, :-1], ends[:, 1:]
+            self._boxes[frame] = np.minimum(first, second), np.maximum(first, second)
+        return self._boxes[frame]
 
 
 @dataclass(frozen=True)
@@ -281,11 +393,33 @@ class Scene:
             InputError: Wrong shapes, or frames that are not rotations.
         """
         traj, A, b = self._validate(trajectories, A, b)
-        parts = [
-            self._check_batch(traj[s : s + _BATCH], A[s : s + _BATCH], b[s : s + _BATCH])
-            for s in range(0, max(len(traj), 1), _BATCH)
-        ]
-        return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+        return self._check(traj, A, b)
+
+    def check_at(self, A: Any, b: Any) -> Callable[[Any], dict[str, np.ndarray]]:
+        """`check` of trajectories that all share one placement of the frames.
+
+        The frames are validated once, here: a search that checks many candidates of one
+        query pays for that once.
+
+        Args:
+            A: `(1, K, D, D)` the frames' rotations.
+            b: `(1, K, D)` the frames' origins [unit].
+
+        Returns:
+            `(N, T, D)` trajectories → what `check` returns for them.
+
+        Raises:
+            InputError: Frames that are not one placement of rotations.
+        """
+        check_frames(A, b, n_frames=len(self.task.frames), dim=self.task.dim)
+        A, b = np.asarray(A, dtype=float), np.asarray(b, dtype=float)
+        if len(A) != 1:
+            raise InputError(f"frames for one placement expected, got {len(A)}")
+
+        def check(trajectories: Any) -> dict[str, np.ndarray]:
+            return self._check(self._trajectories(trajectories), A, b)
+
+        return check
 
     def check_rows(self, trajectories: Any, rows: Any) -> dict[str, np.ndarray]:
         """`check` for query rows `(N, width)` (the frames' parameters, in frame order)."""
@@ -317,31 +451,45 @@ class Scene:
         """
         traj, A, b = self._validate(trajectories, A, b)
         depth = np.zeros(traj.shape[:2])
-        for s in range(0, len(traj), _BATCH):
-            view = _View(self, traj[s : s + _BATCH], A[s : s + _BATCH], b[s : s + _BATCH])
-            for o in self.obstacles:
-                deep = o.shape.penetration(view.frame_points(o.frame))
-                depth[s : s + _BATCH] = np.maximum(depth[s : s + _BATCH], deep)
+        frames = {name: k for k, name in enumerate(self.task.names)}
+        for o in self.obstacles:
+            k = None if o.frame is None else frames[o.frame]
+            local = traj if k is None else _to_frame(traj, A[:, k], b[:, k])
+            depth = np.maximum(depth, o.shape.penetration(local))
         return depth
 
-    def _validate(self, trajectories: Any, A: Any, b: Any) -> tuple[np.ndarray, ...]:
+    def _trajectories(self, trajectories: Any) -> np.ndarray:
         traj = np.asarray(trajectories, dtype=float)
         d = self.task.dim
         if traj.ndim != 3 or traj.shape[1] < 2 or traj.shape[2] != d:
             raise InputError(f"trajectories must have shape (N, T >= 2, {d}), got {traj.shape}")
-        check_frames(A, b, n_frames=len(self.task.frames), dim=d)
+        return traj
+
+    def _validate(self, trajectories: Any, A: Any, b: Any) -> tuple[np.ndarray, ...]:
+        traj = self._trajectories(trajectories)
+        check_frames(A, b, n_frames=len(self.task.frames), dim=self.task.dim)
         A, b = np.asarray(A, dtype=float), np.asarray(b, dtype=float)
         if len(A) != len(traj):
             raise InputError(f"{len(traj)} trajectories but frames for {len(A)}")
         return traj, A, b
 
+    def _check(self, traj: np.ndarray, A: np.ndarray, b: np.ndarray) -> dict[str, np.ndarray]:
+        def rows(x: np.ndarray, s: int) -> np.ndarray:
+            return x if len(x) == 1 else x[s : s + _BATCH]
+
+        parts = [
+            self._check_batch(traj[s : s + _BATCH], rows(A, s), rows(b, s))
+            for s in range(0, max(len(traj), 1), _BATCH)
+        ]
+        return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
     def _check_batch(self, traj: np.ndarray, A: np.ndarray, b: np.ndarray) -> dict[str, np.ndarray]:
-        pts = resample_by_index(traj)
-        finite = np.isfinite(pts).all(axis=(1, 2))
-        view = _View(self, np.where(finite[:, None, None], pts, 0.0), A, b)
+        finite = _finite_points(traj)
+        # Every point a finite trajectory's check points use is finite: the others go.
+        view = _View(self, np.where(finite[:, None, None] & np.isfinite(traj), traj, 0.0), A, b)
         d = {"finite": finite}
         for o in self.obstacles:
-            d[f"clear_{o.name}"] = ~o.shape.strictly_inside(view.frame_points(o.frame)).any(axis=1)
+            d[f"clear_{o.name}"] = ~view.test(o, o.shape.strictly_inside).any(axis=1)
         paper = np.logical_and.reduce(list(d.values()))
         strict = paper.copy()
         for c in self.constraints:
@@ -352,6 +500,19 @@ class Scene:
         out = {key: value & finite for key, value in d.items()}
         out["paper"], out["strict"] = paper & finite, strict & finite
         return out
+
+
+def _finite_points(trajectories: np.ndarray) -> np.ndarray:
+    """`(N,)` whether every check point of each `(N, T, D)` trajectory is finite.
+
+    Resampled only for trajectories with a non-finite or huge input point: a point that
+    no check point uses (T > `CHECK_POINTS`) does not count, as in `resample_by_index`.
+    """
+    finite = (np.abs(trajectories) < _HUGE).all(axis=(1, 2))  # NaN compares False
+    odd = ~finite
+    if odd.any():
+        finite[odd] = np.isfinite(resample_by_index(trajectories[odd])).all(axis=(1, 2))
+    return finite
 
 
 def _entry(section: str, data: Mapping[str, Any], dim: int) -> Placed | Constraint:

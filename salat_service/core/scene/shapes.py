@@ -18,6 +18,7 @@ compare their exact distance with 0.
 
 from __future__ import annotations
 
+import itertools
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
@@ -107,6 +108,16 @@ class Shape(ABC):
         """Axis-aligned bounds in its frame: `(D,)` lower and upper corners (may be ±inf)."""
         return self._bounds()
 
+    def cover(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned boxes whose union holds the shape, boundary included.
+
+        Returns:
+            `(B, D)` lower and `(B, D)` upper corners in its frame (may be ±inf); by
+            default the one box of its bounds.
+        """
+        lower, upper = self._bounds()
+        return lower[None], upper[None]
+
     @abstractmethod
     def _distance(self, points: np.ndarray) -> np.ndarray: ...
 
@@ -175,6 +186,35 @@ class Polygon(Shape):
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self._array.min(axis=0), self._array.max(axis=0)
+
+    @cached_property
+    def _cover(self) -> tuple[np.ndarray, np.ndarray]:
+        v, w = self._array, np.roll(self._array, -1, axis=0)
+        left, right = np.minimum(v[:, 0], w[:, 0]), np.maximum(v[:, 0], w[:, 0])
+        lower, upper = [], []
+        xs = np.unique(v[:, 0])
+        # No vertex lies strictly between two consecutive vertex x's: in that slab the
+        # edges spanning it do not cross, and the polygon is what lies between the 1st
+        # and 2nd of them from below, the 3rd and 4th, ... One box per such stretch.
+        for x0, x1 in itertools.pairwise(xs):
+            span = (left <= x0) & (right >= x1)
+            a, b = v[span], w[span]
+            slope = (b[:, 1] - a[:, 1]) / (b[:, 0] - a[:, 0])
+            y0, y1 = a[:, 1] + (x0 - a[:, 0]) * slope, a[:, 1] + (x1 - a[:, 0]) * slope
+            order = np.argsort(y0 + y1)
+            low, high = np.minimum(y0, y1)[order], np.maximum(y0, y1)[order]
+            for i in range(0, len(order) - 1, 2):
+                lower.append((x0, low[i]))
+                upper.append((x1, high[i + 1]))
+        return np.array(lower), np.array(upper)
+
+    def cover(self) -> tuple[np.ndarray, np.ndarray]:
+        """One box per stretch of the polygon in each slab between its vertices' x's.
+
+        A U-shaped docker's boxes are its back wall and its two arms, not the slot
+        between them that its bounds hold.
+        """
+        return self._cover
 
     @cached_property
     def _edges(self) -> tuple[np.ndarray, ...]:
