@@ -180,23 +180,24 @@ class SkillCheck:
         self.description = dict(description)
         self._depth = depth
 
-    def __call__(self, trajectories: np.ndarray) -> tuple[np.ndarray, list[tuple[str, ...]]]:
+    @property
+    def reasons(self) -> tuple[str, ...]:
+        """What a trajectory can fail: the conditions, then the criterion itself."""
+        return (*self.conditions, self.criterion)
+
+    def __call__(self, trajectories: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Check `(S, T, D)` trajectories.
 
         Returns:
-            `(S,)` passed, and per trajectory the conditions it fails (empty if it passes).
+            `(S,)` passed, and `(S, len(reasons))` which of the `reasons` each fails: the
+            conditions it fails, or the criterion alone when it fails none of them yet
+            does not pass (nothing for one that passes).
         """
         d = self._details(trajectories)
         passed = np.asarray(d[self.criterion], dtype=bool)
-        table = np.stack([np.asarray(d[c], dtype=bool) for c in self.conditions])
-        failed = [
-            ()
-            if passed[i]
-            else tuple(c for c, ok in zip(self.conditions, table[:, i], strict=True) if not ok)
-            or (self.criterion,)
-            for i in range(len(passed))
-        ]
-        return passed, failed
+        fails = np.stack([~np.asarray(d[c], dtype=bool) for c in self.conditions], axis=1)
+        fails &= ~passed[:, None]
+        return passed, np.column_stack([fails, ~passed & ~fails.any(axis=1)])
 
     def depth(self, trajectories: np.ndarray) -> np.ndarray:
         """`(S,)` deepest penetration into the obstacles [unit]; zeros without obstacles."""
@@ -385,10 +386,11 @@ class _Search:
         self.ik_iterations = 0
         self.failures: dict[str, Counter] = {"skill": Counter(), "robot": Counter()}
         # The closest robot-stage miss (closer than any skill-stage one), and the
-        # skill-stage misses failing fewest conditions: their depths, which rank them,
-        # are measured only if the search ends without a verified candidate.
+        # skill-stage misses failing fewest conditions (index, trajectory, attention,
+        # reasons failed): their depths, which rank them, are measured only if the
+        # search ends without a verified candidate.
         self.closest: Candidate | None = None
-        self.near: list[Candidate] = []
+        self.near: list[tuple[int, np.ndarray, np.ndarray | None, np.ndarray]] = []
         self.found: Candidate | None = None
         self.stopped = ""
         self.group = 1
@@ -406,33 +408,63 @@ class _Search:
         """Check candidates `(S, T, D)` in order; True once one passes every check.
 
         They are skill-checked in groups of 1, 2, 4, ... up to `CHECK_BATCH`, growing
-        across calls: a search whose first candidates pass pays for few checks, one
-        whose candidates fail for few calls.
+        across calls (a group takes the rest of the batch where that is less than the next
+        group): a search whose first candidates pass pays for few checks, one whose
+        candidates fail for few calls.
         """
         start = 0
         while start < len(trajectories):
             if self.out_of_time():
                 return False
-            group = trajectories[start : start + self.group][: self.left()]
-            passed, failed = self.check(group)
-            done = False
-            for i in range(len(group)):
-                self.examined += 1
-                att = None if attention is None else attention[start + i]
-                candidate = Candidate(self.examined - 1, group[i], att)
-                if not passed[i]:
-                    self.failures["skill"].update(failed[i])
-                    self._keep_near(dataclasses.replace(candidate, stage="skill", failed=failed[i]))
-                elif self._robot_passes(candidate) or self.stopped:
-                    done = True
-                    break
-            if done:
+            rest = len(trajectories) - start
+            size = rest if rest < self.group + min(2 * self.group, CHECK_BATCH) else self.group
+            group = trajectories[start : start + size][: self.left()]
+            att = None if attention is None else attention[start : start + len(group)]
+            if self._examine_group(group, att):
                 return self.found is not None
             if self.left() <= 0:
                 self.stopped = "max_candidates"
                 return False
             start, self.group = start + len(group), min(2 * self.group, CHECK_BATCH)
         return False
+
+    def _examine_group(self, group: np.ndarray, attention: np.ndarray | None) -> bool:
+        """Skill-check a group, then robot-check its passers in order.
+
+        Returns:
+            True once one passes every check or the search must stop; the candidates up
+            to there count as examined.
+        """
+        passed, fails = self.check(group)
+        base, end, done = self.examined, len(group), False
+        for i in np.flatnonzero(passed):
+            att = None if attention is None else attention[i]
+            if self._robot_passes(Candidate(base + int(i), group[i], att)) or self.stopped:
+                end, done = int(i) + 1, True
+                break
+        self.examined = base + end
+        self._count_misses(group[:end], attention, fails[:end], base)
+        return done
+
+    def _count_misses(
+        self, group: np.ndarray, attention: np.ndarray | None, fails: np.ndarray, base: int
+    ) -> None:
+        """Count a group's skill-stage misses per reason; keep those failing fewest."""
+        n_failed = fails.sum(axis=1)
+        missed = n_failed > 0
+        if not missed.any():
+            return
+        for reason, n in zip(self.check.reasons, fails[missed].sum(axis=0), strict=True):
+            if n:
+                self.failures["skill"][reason] += int(n)
+        fewest = int(n_failed[missed].min())
+        if self.near and fewest > int(self.near[0][3].sum()):
+            return
+        if not self.near or fewest < int(self.near[0][3].sum()):
+            self.near = []
+        for i in np.flatnonzero(n_failed == fewest):
+            att = None if attention is None else attention[i]
+            self.near.append((base + int(i), group[i], att, fails[i]))
 
     def _robot_passes(self, candidate: Candidate) -> bool:
         if self.robot is None:
@@ -458,21 +490,14 @@ class _Search:
             self.closest = checked
         return False
 
-    def _keep_near(self, miss: Candidate) -> None:
-        if not self.near or len(miss.failed) < len(self.near[0].failed):
-            self.near = [miss]
-        elif len(miss.failed) == len(self.near[0].failed):
-            self.near.append(miss)
-
     def _closest(self) -> Candidate:
         """The closest miss: the robot-stage one, else the shallowest of the nearest."""
         if self.closest is not None:
             return self.closest
-        depths = self.check.depth(np.stack([m.trajectory for m in self.near]))
-        near = [
-            dataclasses.replace(m, depth=float(d)) for m, d in zip(self.near, depths, strict=True)
-        ]
-        return min(near, key=Candidate.closeness)
+        depths = self.check.depth(np.stack([m[1] for m in self.near]))
+        index, trajectory, attention, fails = self.near[int(np.argmin(depths))]  # first of ties
+        failed = tuple(r for r, f in zip(self.check.reasons, fails, strict=True) if f)
+        return Candidate(index, trajectory, attention, "skill", failed, float(depths.min()))
 
     def result(self) -> VerifiedResult:
         found = self.found

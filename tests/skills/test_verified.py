@@ -130,8 +130,9 @@ def test_candidates_come_mean_first_then_most_likely_draws(docker_skill) -> None
     assert result.failures == {"skill": {"never": 20}}
     assert result.candidate.index == 0  # every miss alike: the earliest is the closest
     examined = np.concatenate(seen)
-    # Checked in groups growing over the search, the mean included: 1, 2, 4, 8, the rest.
-    assert [len(x) for x in seen] == [1, 2, 4, 8, 5]
+    # Checked in groups growing over the search, the mean included: 1, 2, 4, then the
+    # batch's 13 left (fewer than 8 and the 16 after it).
+    assert [len(x) for x in seen] == [1, 2, 4, 13]
     np.testing.assert_array_equal(examined[0], model.generate(A, b).trajectories[0])
     # Then the batch's draws, most likely first.
     draws = model.sample(A, b, 19, seed=_batch_seed(7, 0))

@@ -113,6 +113,16 @@ class Placed:
         return {**out, **self.shape.to_dict()}
 
 
+def _margin(trajectories: np.ndarray, b: np.ndarray) -> float:
+    """How far outside a shape's cover a computed point of it may fall [unit].
+
+    The rounding of frame coordinates computed from these points and origins, and the
+    shapes' boundary tolerance, with room to spare.
+    """
+    scale = max(np.abs(trajectories).max(initial=0.0), np.abs(b).max(initial=0.0))
+    return _ROUNDING * (1.0 + scale) + 10 * BOUNDARY_TOL
+
+
 @functools.lru_cache(maxsize=64)
 def _layout(t: int, n_points: int) -> tuple[np.ndarray, ...]:
     """Where `resample_by_index` takes `n_points` check points from T input points.
@@ -164,8 +174,7 @@ class _View:
         self._flat = trajectories.reshape(n * t, d)
         self._lo, self._w, self._count, self._first = _layout(t, n_points)
         self.shape = (n, n_points)
-        scale = max(np.abs(trajectories).max(initial=0.0), np.abs(b).max(initial=0.0))
-        self._margin = _ROUNDING * (1.0 + scale) + 10 * BOUNDARY_TOL
+        self._margin = _margin(trajectories, b)
         self._frames = {name: k for k, name in enumerate(scene.task.names)}
         self._regions = {r.name: r for r in scene.regions}
         self._boxes: dict[str | None, tuple[np.ndarray, np.ndarray]] = {}
@@ -186,7 +195,7 @@ class _View:
         return self._points(frame, *np.nonzero(mask))
 
     def test(self, placed: Placed, test: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
-        """`(N, P)` a shape's pointwise `test`, False at points away from its bounds.
+        """`(N, P)` a shape's pointwise `test`, False at points away from its cover.
 
         `test` must be False outside the shape's cover (inflated by the boundary
         tolerance), as `strictly_inside` and `contains` are.
@@ -447,15 +456,26 @@ class Scene:
             b: `(N, K, D)` the frames' origins [unit].
 
         Returns:
-            `(N, T)` the largest penetration depth over the obstacles, 0 where clear [unit].
+            `(N, T)` the largest penetration depth over the obstacles, 0 where clear, NaN
+            at a point that is not finite [unit].
         """
         traj, A, b = self._validate(trajectories, A, b)
         depth = np.zeros(traj.shape[:2])
         frames = {name: k for k, name in enumerate(self.task.names)}
-        for o in self.obstacles:
-            k = None if o.frame is None else frames[o.frame]
-            local = traj if k is None else _to_frame(traj, A[:, k], b[:, k])
-            depth = np.maximum(depth, o.shape.penetration(local))
+        margin = _margin(traj, b)
+        for s in range(0, len(traj), _BATCH):
+            rows = slice(s, s + _BATCH)
+            for o in self.obstacles:
+                k = None if o.frame is None else frames[o.frame]
+                local = traj[rows] if k is None else _to_frame(traj[rows], A[rows, k], b[rows, k])
+                # Only points inside a shape have a depth, and those lie in its cover.
+                lower, upper = o.shape.cover()
+                near = np.zeros(local.shape[:2], dtype=bool)
+                for low, high in zip(lower - margin, upper + margin, strict=True):
+                    near |= ((local > low) & (local < high)).all(axis=-1)
+                block = depth[rows]  # a view: written through
+                block[near] = np.maximum(block[near], o.shape.penetration(local[near]))
+        depth[~np.isfinite(traj).all(axis=-1)] = np.nan  # no depth to speak of
         return depth
 
     def _trajectories(self, trajectories: Any) -> np.ndarray:
