@@ -34,7 +34,10 @@ The rule that keeps replicas consistent:
 - **Catch-up**: at start a replica asks every other (`QueryTarget.ALL`, no consolidation,
   which would keep one reply per key) for `salat/models/<skill>/current` of each of its
   skills and applies the greatest pair, before its training thread starts, so that a
-  replica that starts later does not train what the others have.
+  replica that starts later does not train what the others have. The query carries the
+  asker's own announcement, and a replica whose pair is lower applies it: one catch-up
+  that gets through reconciles both sides, also when the other side's own catch-up ran
+  before it could see the asker (two replicas that trained a first version apart).
 
 Skill definitions are not replicated: every replica must have the skill (shipped, or
 defined on each). A skill this replica does not have is ignored in announcements.
@@ -236,8 +239,11 @@ class Replicator:
             self._thread = None
 
     # ------------------------------------------------------------------ queryable
-    def answer(self, key: str, _message: dict[str, Any] | None) -> dict[str, Any]:
+    def answer(self, key: str, message: dict[str, Any] | None) -> dict[str, Any]:
         """`<ns>/models/<skill>/current` and `<ns>/models/<skill>/<version>` (see module doc).
+
+        A catch-up's `message` is the asker's own announcement (or none): one greater
+        than this replica's is applied here too, on the replication thread.
 
         Raises:
             WireError: `bad_request` for another key, `not_trained` for a version not held.
@@ -249,6 +255,7 @@ class Replicator:
         skill, which = rest
         self.library.spec(skill)  # unknown_skill
         if which == "current":
+            self._consider(skill, message)
             ann = self.current(skill)
             if ann is None:
                 raise WireError(
@@ -270,6 +277,18 @@ class Replicator:
             "meta": meta,
             "data": data,
         }
+
+    def _consider(self, skill: str, message: dict[str, Any] | None) -> None:
+        """Queue an asker's announcement that is ahead of this replica's for applying."""
+        if message is None:
+            return
+        try:
+            ann = _check_announcement(message, skill)
+        except WireError as exc:
+            log.warning("catch-up of %s from another replica: %s", skill, exc)
+            return
+        if _rank(ann) > _rank(self.current(skill)):
+            self._jobs.put((self.keys.models(skill), pack(ann)))
 
     # ------------------------------------------------------------------ publishing
     def _on_event(self, skill: str, event: dict[str, Any]) -> None:
@@ -324,7 +343,7 @@ class Replicator:
         applied = []
         for skill in self.library.names:
             best = None
-            for msg in self._ask_all(self.keys.model(skill, "current")):
+            for msg in self._ask_all(self.keys.model(skill, "current"), self.current(skill)):
                 try:
                     ann = _check_announcement(msg, skill)
                 except WireError as exc:
@@ -400,7 +419,7 @@ class Replicator:
             ErrorCode.NO_SERVER, f"no replica sent version {version} of {skill!r} ({sha[:12]}...)"
         )
 
-    def _ask_all(self, key: str) -> list[dict[str, Any]]:
+    def _ask_all(self, key: str, message: Mapping[str, Any] | None = None) -> list[dict[str, Any]]:
         """Every replica's ok answer on a key (errors and undecodable answers skipped)."""
         session = self._session
         if session is None:
@@ -410,6 +429,7 @@ class Replicator:
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
             timeout=self.timeout,
+            **({} if message is None else {"payload": pack(message), "encoding": _ENCODING}),
         )
         out = []
         for reply in replies:

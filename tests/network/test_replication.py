@@ -343,27 +343,36 @@ def see_each_other(servers: list[Any], wait: float = 120.0) -> None:
             time.sleep(0.05)
 
 
-def test_replicas_that_trained_at_once_converge_on_the_larger_hash(tmp_path: Path) -> None:
+def _replica(
+    tmp_path: Path, name: str, seed: int, endpoint: str, listen: bool
+) -> tuple[SkillLibrary, Any, Any]:
+    """An in-process replica that trained a version 1 (epoch 0) on `line_demos(seed)`.
+
+    Returns its library, its replicator (not started) and its started server.
+    """
     from salat_service.network.replication import Replicator
     from salat_service.network.server import ServerConfig, SkillServer
     from salat_service.network.service import SkillService
 
-    spec = SkillSpec.from_dict(SPEC)
+    library = SkillLibrary({SKILL: SkillSpec.from_dict(SPEC)}, tmp_path / name)
+    library.train(SKILL, line_demos(seed=seed))
+    replicator = Replicator(library, KEYS, name)
+    server = SkillServer(
+        SkillService(library),
+        session_config(**{"listen" if listen else "connect": [endpoint]}),
+        ServerConfig(server_id=name),
+        handlers=replicator.handlers(),
+    )
+    server.start()
+    return library, replicator, server
+
+
+def test_replicas_that_trained_at_once_converge_on_the_larger_hash(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     libraries, servers, replicators = [], [], []
     try:
         for i, name in enumerate(("p", "q")):
-            library = SkillLibrary({SKILL: spec}, tmp_path / name)
-            library.train(SKILL, line_demos(seed=10 + i))  # both a version 1, epoch 0
-            replicator = Replicator(library, KEYS, name)
-            links = {"listen": [endpoint]} if i == 0 else {"connect": [endpoint]}
-            server = SkillServer(
-                SkillService(library),
-                session_config(**links),
-                ServerConfig(server_id=name),
-                handlers=replicator.handlers(),
-            )
-            server.start()
+            library, replicator, server = _replica(tmp_path, name, 10 + i, endpoint, i == 0)
             libraries.append(library)
             servers.append(server)
             replicators.append(replicator)
@@ -392,6 +401,37 @@ def test_replicas_that_trained_at_once_converge_on_the_larger_hash(tmp_path: Pat
             assert time.monotonic() < deadline
             time.sleep(0.05)
         assert {r.current(SKILL)["epoch"] for r in replicators} == {2}
+    finally:
+        for replicator in replicators:
+            replicator.close()
+        for server in servers:
+            server.close()
+
+
+@pytest.mark.parametrize("first_seed", [10, 11], ids=["first-seed10", "first-seed11"])
+def test_replicas_that_trained_apart_converge_by_one_catch_up(
+    tmp_path: Path, first_seed: int
+) -> None:
+    """The first replica catches up alone, the second when it sees the first: both end on
+    the larger hash, whichever of them holds it (the second's query carries its own)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    libraries, servers, replicators = [], [], []
+    try:
+        for i, (name, seed) in enumerate((("p", first_seed), ("q", 21 - first_seed))):
+            library, replicator, server = _replica(tmp_path, name, seed, endpoint, i == 0)
+            if i == 0:
+                replicator.start(server.session)  # no one to catch up from yet
+            libraries.append(library)
+            servers.append(server)
+            replicators.append(replicator)
+        shas = [lib.current(SKILL).meta["sha256"] for lib in libraries]
+        see_each_other(servers)
+        replicators[1].start(servers[1].session)
+        winner = max(shas)
+        deadline = time.monotonic() + 10
+        while {lib.current(SKILL).meta["sha256"] for lib in libraries} != {winner}:
+            assert time.monotonic() < deadline, [lib.current(SKILL).meta for lib in libraries]
+            time.sleep(0.05)
     finally:
         for replicator in replicators:
             replicator.close()
