@@ -23,6 +23,16 @@ U = [[-1.6, 1.5], [-1.6, -1.5], [2.4, -1.5], [2.4, -0.9], [-0.8, -0.9], [-0.8, 0
 U.append([2.4, 1.5])  # the docker benchmark's U polygon, slot open towards +x
 TASK_2D = TaskSpec.from_pairs([("start", "pose2d"), ("goal", "pose2d")], dim=2)
 TASK_3D = TaskSpec.from_pairs([("source", "pose2d"), ("goal", "position3d")], dim=3)
+EVERY_SHAPE = [
+    Polygon(tuple(map(tuple, U))),
+    Disc((0.0, 0.0), 1.0),
+    Segment((0.0, 0.0), (1.0, 1.0), 0.5),
+    Box((0.0, 0.0), (1.0, 1.0)),
+    Box((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)),
+    Sphere((0.0, 0.0, 0.0), 1.0),
+    Cylinder((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.5),
+    Plane((0.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+]
 
 
 def line(*points: tuple[float, ...], n: int = 50) -> np.ndarray:
@@ -128,20 +138,7 @@ def test_polygon_cover_holds_every_point_it_contains() -> None:
         assert covered.mean() < 1.0  # tighter than the square around it
 
 
-@pytest.mark.parametrize(
-    "shape",
-    [
-        Polygon(tuple(map(tuple, U))),
-        Disc((0.0, 0.0), 1.0),
-        Segment((0.0, 0.0), (1.0, 1.0), 0.5),
-        Box((0.0, 0.0), (1.0, 1.0)),
-        Box((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)),
-        Sphere((0.0, 0.0, 0.0), 1.0),
-        Cylinder((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.5),
-        Plane((0.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
-    ],
-    ids=lambda s: f"{s.kind}{s.dim}d",
-)
+@pytest.mark.parametrize("shape", EVERY_SHAPE, ids=lambda s: f"{s.kind}{s.dim}d")
 def test_every_shape_is_vectorised_and_consistent(shape) -> None:
     pts = np.random.default_rng(0).uniform(-2.5, 2.5, size=(7, 300, shape.dim))
     sd = shape.signed_distance(pts)
@@ -302,18 +299,6 @@ def test_batches_are_scored_alike() -> None:
     assert SCENE.checker("paper")(trajs, rows).tolist() == d["paper"].tolist()
 
 
-SHAPES_ALL = [
-    Polygon(tuple(map(tuple, U))),
-    Disc((0.0, 0.0), 1.0),
-    Segment((0.0, 0.0), (1.0, 1.0), 0.5),
-    Box((0.0, 0.0), (1.0, 1.0)),
-    Box((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)),
-    Sphere((0.0, 0.0, 0.0), 1.0),
-    Cylinder((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.5),
-    Plane((0.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
-]
-
-
 def _one_shape_scene(shape) -> tuple[Scene, TaskSpec, str]:
     """The shape as an obstacle and as a region passed through, in a rotated frame."""
     task, frame = (TASK_2D, "start") if shape.dim == 2 else (TASK_3D, "source")
@@ -326,7 +311,7 @@ def _one_shape_scene(shape) -> tuple[Scene, TaskSpec, str]:
     return scene, task, frame
 
 
-@pytest.mark.parametrize("shape", SHAPES_ALL, ids=lambda s: f"{s.kind}{s.dim}d")
+@pytest.mark.parametrize("shape", EVERY_SHAPE, ids=lambda s: f"{s.kind}{s.dim}d")
 def test_every_check_point_is_tested(shape) -> None:
     """The check computes only the check points near a shape: the verdicts of all of them."""
     scene, task, frame = _one_shape_scene(shape)
