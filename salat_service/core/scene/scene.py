@@ -123,6 +123,22 @@ def _margin(trajectories: np.ndarray, b: np.ndarray) -> float:
     return _ROUNDING * (1.0 + scale) + 10 * BOUNDARY_TOL
 
 
+def _meets(low: np.ndarray, high: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Whether boxes `[low, high]` `(..., D)` overlap any of `[lower, upper]` `(B, D)`.
+
+    Open boxes (touching is not overlapping: the callers inflate them), compared
+    coordinate by coordinate: numpy's `all` over a short last axis costs several times
+    the comparisons themselves.
+    """
+    out = np.zeros(low.shape[:-1], dtype=bool)
+    for box_low, box_high in zip(lower, upper, strict=True):
+        meets = (high[..., 0] > box_low[0]) & (low[..., 0] < box_high[0])
+        for j in range(1, low.shape[-1]):
+            meets &= (high[..., j] > box_low[j]) & (low[..., j] < box_high[j])
+        out |= meets
+    return out
+
+
 @functools.lru_cache(maxsize=64)
 def _layout(t: int, n_points: int) -> tuple[np.ndarray, ...]:
     """Where `resample_by_index` takes `n_points` check points from T input points.
@@ -219,9 +235,10 @@ class _View:
         return self._inside[region]
 
     def _points(self, frame: str | None, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        at = rows * self._traj.shape[1] + self._lo[cols]
-        w = self._w[cols, None]
-        points = self._flat[at] * (1 - w) + self._flat[at + 1] * w
+        # `take`: twice as fast as fancy indexing here, the same values.
+        at = rows * self._traj.shape[1] + np.take(self._lo, cols)
+        w = np.take(self._w, cols)[:, None]
+        points = np.take(self._flat, at, axis=0) * (1 - w) + np.take(self._flat, at + 1, axis=0) * w
         if frame is None:
             return points
         k = self._frames[frame]
@@ -236,10 +253,7 @@ class _View:
         """
         low, high = self._segment_boxes(placed.frame)
         lower, upper = placed.shape.cover()
-        m = self._margin
-        meets = np.zeros(low.shape[:2], dtype=bool)
-        for box_low, box_high in zip(lower - m, upper + m, strict=True):
-            meets |= ((high > box_low) & (low < box_high)).all(axis=-1)
+        meets = _meets(low, high, lower - self._margin, upper + self._margin)
         rows, segments = np.nonzero(meets & (self._count > 0))
         count = self._count[segments]
         # Each segment's points in order: its first point plus 0, 1, ..., count - 1.
@@ -470,9 +484,7 @@ class Scene:
                 local = traj[rows] if k is None else _to_frame(traj[rows], A[rows, k], b[rows, k])
                 # Only points inside a shape have a depth, and those lie in its cover.
                 lower, upper = o.shape.cover()
-                near = np.zeros(local.shape[:2], dtype=bool)
-                for low, high in zip(lower - margin, upper + margin, strict=True):
-                    near |= ((local > low) & (local < high)).all(axis=-1)
+                near = _meets(local, local, lower - margin, upper + margin)
                 block = depth[rows]  # a view: written through
                 block[near] = np.maximum(block[near], o.shape.penetration(local[near]))
         depth[~np.isfinite(traj).all(axis=-1)] = np.nan  # no depth to speak of
