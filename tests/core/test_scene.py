@@ -282,6 +282,11 @@ def test_traverses_needs_one_unbroken_run_end_to_end() -> None:
     # Into the corridor and back out of the same end.
     back = line((10, 0), (16, 0), (10, 0))
     assert not check(back)["traverses_corridor"]
+    # Two trajectories of one batch: the first ends in the corridor's one half, the second
+    # starts in its other; their runs are not one.
+    halves = np.concatenate([line((10, 0), (14, 0)), line((16, 0), (20, 0))])
+    d = SCENE.check(halves, *frames(ROWS * 2))
+    assert d["traverses_corridor"].tolist() == [False, False]
 
 
 def test_non_finite_trajectories_fail_every_condition() -> None:

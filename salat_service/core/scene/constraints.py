@@ -55,9 +55,6 @@ class View(Protocol):
         In a frame of the skill; `None`: skill space.
         """
 
-    def where(self, frame: str | None, mask: np.ndarray) -> np.ndarray:
-        """`(M, D)` the points where `mask: (N, P)` holds, row by row, in a frame [unit]."""
-
     def region_shape(self, region: str) -> Shape:
         """The region's shape."""
 
@@ -66,6 +63,14 @@ class View(Protocol):
 
     def inside(self, region: str) -> np.ndarray:
         """`(N, P)` whether each point lies in the region."""
+
+    def inside_points(self, region: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points in the region, row by row.
+
+        Returns:
+            `(M,)` their trajectories and point indices, and `(M, D)` their coordinates
+            in the region's frame [unit].
+        """
 
 
 @dataclass(frozen=True)
@@ -212,22 +217,18 @@ class Traverses(Constraint):
             raise ConfigError(f"reach must be [low, high] with low < high, got {list(self.reach)}")
 
     def _evaluate(self, view: View) -> np.ndarray:
-        inside = view.inside(self.region)
-        n, p = inside.shape
-        # A False column after every trajectory: no run continues into the next one.
-        flat = np.concatenate([inside, np.zeros((n, 1), bool)], axis=1).ravel()
-        starts = flat & ~np.concatenate([[False], flat[:-1]])
-        if not starts.any():
-            return np.zeros(n, bool)
-        # The run of each point inside, and its coordinate, in the same row-major order.
-        run = (np.cumsum(starts) - 1)[flat]
-        coord = view.where(view.region_frame(self.region), inside)[:, AXES.index(self.axis)]
-        n_runs = int(starts.sum())
-        low = np.bincount(run[coord < self.reach[0]], minlength=n_runs) > 0
-        high = np.bincount(run[coord > self.reach[1]], minlength=n_runs) > 0
-        owner = np.flatnonzero(starts) // (p + 1)
-        through = np.zeros(n, bool)
-        through[owner[low & high]] = True
+        rows, cols, points = view.inside_points(self.region)
+        through = np.zeros(len(view.inside(self.region)), bool)
+        if not len(rows):
+            return through
+        # A run starts at a trajectory's first point inside, or after a point outside.
+        starts = np.ones(len(rows), bool)
+        starts[1:] = (rows[1:] != rows[:-1]) | (cols[1:] != cols[:-1] + 1)
+        run = np.cumsum(starts) - 1
+        coord = points[:, AXES.index(self.axis)]
+        low = np.bincount(run[coord < self.reach[0]], minlength=run[-1] + 1) > 0
+        high = np.bincount(run[coord > self.reach[1]], minlength=run[-1] + 1) > 0
+        through[rows[starts][low & high]] = True
         return through
 
 

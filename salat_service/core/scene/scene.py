@@ -194,7 +194,7 @@ class _View:
         self._frames = {name: k for k, name in enumerate(scene.task.names)}
         self._regions = {r.name: r for r in scene.regions}
         self._boxes: dict[str | None, tuple[np.ndarray, np.ndarray]] = {}
-        self._inside: dict[str, np.ndarray] = {}
+        self._inside: dict[str, tuple[np.ndarray, tuple[np.ndarray, ...]]] = {}
         self._at: dict[tuple[str | None, int], np.ndarray] = {}
 
     def at(self, frame: str | None, index: int | np.ndarray) -> np.ndarray:
@@ -206,21 +206,13 @@ class _View:
             self._at[frame, index] = self._points(frame, np.arange(n), np.full(n, index % p))
         return self._at[frame, index]
 
-    def where(self, frame: str | None, mask: np.ndarray) -> np.ndarray:
-        """`(M, D)` the check points where `mask: (N, P)` holds, row by row [unit]."""
-        return self._points(frame, *np.nonzero(mask))
-
     def test(self, placed: Placed, test: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """`(N, P)` a shape's pointwise `test`, False at points away from its cover.
 
         `test` must be False outside the shape's cover (inflated by the boundary
         tolerance), as `strictly_inside` and `contains` are.
         """
-        rows, cols = self._near(placed)
-        out = np.zeros(self.shape, dtype=bool)
-        if len(rows):
-            out[rows, cols] = test(self._points(placed.frame, rows, cols))
-        return out
+        return self._test(placed, test)[0]
 
     def region_shape(self, region: str) -> Shape:
         return self._regions[region].shape
@@ -229,10 +221,27 @@ class _View:
         return self._regions[region].frame
 
     def inside(self, region: str) -> np.ndarray:
+        return self._inside_region(region)[0]
+
+    def inside_points(self, region: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._inside_region(region)[1]
+
+    def _inside_region(self, region: str) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
         if region not in self._inside:
             placed = self._regions[region]
-            self._inside[region] = self.test(placed, placed.shape.contains)
+            self._inside[region] = self._test(placed, placed.shape.contains)
         return self._inside[region]
+
+    def _test(
+        self, placed: Placed, test: Callable[[np.ndarray], np.ndarray]
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """`test`'s `(N, P)` verdicts, and the rows, columns and points where it holds."""
+        rows, cols = self._near(placed)
+        out = np.zeros(self.shape, dtype=bool)
+        points = self._points(placed.frame, rows, cols)
+        holds = test(points) if len(rows) else np.zeros(0, dtype=bool)
+        out[rows, cols] = holds
+        return out, (rows[holds], cols[holds], points[holds])
 
     def _points(self, frame: str | None, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         # `take`: twice as fast as fancy indexing here, the same values.
