@@ -600,10 +600,10 @@ def warm_draws(
 ) -> None:
     """Draw now the sample batches that a verified search seeded `seed` asks for first.
 
-    A sampling model keeps its draws per seed and batch size (`SALaT`'s inverse flows
-    cost most of a sampled generation: about 30 ms a batch of `BATCH`), and they do not
-    depend on the query; drawn here, with any frames, they are not paid for by the first
-    requests. A model that only generates its mean has nothing to draw.
+    A sampling model keeps its draws per seed and batch size (`SALaT`: its inverse flows
+    cost most of a sampled generation), and they do not depend on the query; drawn here,
+    with any frames, they are not paid for by the first requests. A model that only
+    generates its mean has nothing to draw.
 
     Args:
         model: The fitted model.

@@ -244,7 +244,7 @@ class _View:
         return out, (rows[holds], cols[holds], points[holds])
 
     def _points(self, frame: str | None, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        # `take`: twice as fast as fancy indexing here, the same values.
+        # `take`: faster than fancy indexing here, the same values.
         at = rows * self._traj.shape[1] + np.take(self._lo, cols)
         w = np.take(self._w, cols)[:, None]
         points = np.take(self._flat, at, axis=0) * (1 - w) + np.take(self._flat, at + 1, axis=0) * w
