@@ -458,9 +458,10 @@ class _Search:
             if n:
                 self.failures["skill"][reason] += int(n)
         fewest = int(n_failed[missed].min())
-        if self.near and fewest > int(self.near[0][3].sum()):
+        kept = int(self.near[0][3].sum()) if self.near else None
+        if kept is not None and fewest > kept:
             return
-        if not self.near or fewest < int(self.near[0][3].sum()):
+        if kept is None or fewest < kept:
             self.near = []
         for i in np.flatnonzero(n_failed == fewest):
             att = None if attention is None else attention[i]

@@ -113,6 +113,14 @@ class Placed:
         return {**out, **self.shape.to_dict()}
 
 
+def _in_frame(points: np.ndarray, A: np.ndarray, b: np.ndarray, k: int | None) -> np.ndarray:
+    """`(N, P, D)` points in frame `k` of `A: (N, K, D, D)`, `b: (N, K, D)`.
+
+    `k = None`: the points as they are, in skill space.
+    """
+    return points if k is None else _to_frame(points, A[:, k], b[:, k])
+
+
 def _margin(trajectories: np.ndarray, b: np.ndarray) -> float:
     """How far outside a shape's cover a computed point of it may fall [unit].
 
@@ -272,10 +280,7 @@ class _View:
     def _segment_boxes(self, frame: str | None) -> tuple[np.ndarray, np.ndarray]:
         """`(N, T - 1, D)` lower and upper corners of each segment in a frame."""
         if frame not in self._boxes:
-            ends = self._traj
-            if frame is not None:
-                k = self._frames[frame]
-                ends = _to_frame(ends, self._A[:, k], self._b[:, k])
+            ends = _in_frame(self._traj, self._A, self._b, self._frames.get(frame))
             first, second = ends[:, :-1], ends[:, 1:]
             self._boxes[frame] = np.minimum(first, second), np.maximum(first, second)
         return self._boxes[frame]
@@ -484,13 +489,13 @@ class Scene:
         """
         traj, A, b = self._validate(trajectories, A, b)
         depth = np.zeros(traj.shape[:2])
-        frames = {name: k for k, name in enumerate(self.task.names)}
+        frames = self.task.names
         margin = _margin(traj, b)
         for s in range(0, len(traj), _BATCH):
             rows = slice(s, s + _BATCH)
             for o in self.obstacles:
-                k = None if o.frame is None else frames[o.frame]
-                local = traj[rows] if k is None else _to_frame(traj[rows], A[rows, k], b[rows, k])
+                k = None if o.frame is None else frames.index(o.frame)
+                local = _in_frame(traj[rows], A[rows], b[rows], k)
                 # Only points inside a shape have a depth, and those lie in its cover.
                 lower, upper = o.shape.cover()
                 near = _meets(local, local, lower - margin, upper + margin)
