@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -119,6 +120,12 @@ def check_frames(A: Any, b: Any, n_frames: int | None = None, dim: int | None = 
         raise InputError(f"expected {n_frames} frames per query, got {k}")
     if dim is not None and d != dim:
         raise InputError(f"expected frames of dimension {dim}, got {d}")
+    err = np.abs(np.swapaxes(A_np, -1, -2) @ A_np - np.eye(d)).max(axis=(-1, -2))  # (N, K)
+    # Orthonormal within the tolerance means finite with |det| = 1 (NaN, infinities and
+    # overflow all fail `<=`): the usual frames need no determinant. Any other is
+    # diagnosed in the order below, so that the error names the same problem.
+    if (err <= _ORTHO_TOL).all() and np.isfinite(b_np).all():
+        return
     if not (np.isfinite(A_np).all() and np.isfinite(b_np).all()):
         raise InputError("frames contain NaN or infinite values")
     det = np.linalg.det(A_np)
@@ -128,25 +135,19 @@ def check_frames(A: Any, b: Any, n_frames: int | None = None, dim: int | None = 
         raise FrameError(
             f"frame {kk} of query {n} has a singular rotation (det = {det[n, kk]:.3g})"
         )
-    gram = np.swapaxes(A_np, -1, -2) @ A_np
-    err = np.abs(gram - np.eye(d)).max(axis=(-1, -2))
-    bad = np.argwhere(err > _ORTHO_TOL)
-    if len(bad):
-        n, kk = bad[0]
-        raise FrameError(
-            f"frame {kk} of query {n} is not a rotation (|AᵀA − I| = {err[n, kk]:.3g}); "
-            "frames must be orthonormal"
-        )
+    n, kk = np.argwhere(~(err <= _ORTHO_TOL))[0]
+    raise FrameError(
+        f"frame {kk} of query {n} is not a rotation (|AᵀA − I| = {err[n, kk]:.3g}); "
+        "frames must be orthonormal"
+    )
 
 
-def _rot_z(theta: np.ndarray, dim: int) -> np.ndarray:
-    """Rotations about z: `(N,)` angles [rad] → `(N, dim, dim)`."""
+def _rot_z(theta: np.ndarray, A: np.ndarray) -> None:
+    """Write rotations about z by `(N,)` angles [rad] into zeroed `A: (N, D, D)`."""
     c, s = np.cos(theta), np.sin(theta)
-    A = np.zeros((len(theta), dim, dim))
     A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1] = c, -s, s, c
-    if dim == 3:
+    if A.shape[-1] == 3:
         A[:, 2, 2] = 1.0
-    return A
 
 
 def _quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -184,29 +185,25 @@ class Layout:
         """Number of parameters."""
         return len(self.fields)
 
-    def frames(self, params: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
-        """Build frames from parameter rows.
+    def fill(self, params: np.ndarray, A: np.ndarray, b: np.ndarray) -> None:
+        """Write the frames of parameter rows into zeroed arrays (views of a batch).
 
         Args:
             params: `(N, width)` task parameters [unit, rad].
-            dim: Skill dimension (2 or 3).
-
-        Returns:
-            `A: (N, dim, dim)` and `b: (N, dim)`.
+            A: `(N, D, D)` rotations to fill, D the skill's dimension (2 or 3).
+            b: `(N, D)` origins to fill [unit].
         """
-        n = len(params)
-        b = np.zeros((n, dim))
         if self.name in ("pose2d", "position2d"):
             b[:, :2] = params[:, :2]
         else:
             b[:] = params[:, :3]
         if self.name == "pose2d":
-            A = _rot_z(params[:, 2], dim)
+            _rot_z(params[:, 2], A)
         elif self.name == "pose3d":
-            A = _quat_to_rot(params[:, 3:7])
+            A[:] = _quat_to_rot(params[:, 3:7])
         else:
-            A = np.broadcast_to(np.eye(dim), (n, dim, dim)).copy()
-        return A, b
+            for i in range(A.shape[-1]):
+                A[:, i, i] = 1.0
 
 
 LAYOUTS: dict[str, Layout] = {
@@ -242,6 +239,21 @@ class FrameSpec:
             )
 
 
+def _refuse_values(name: str, p: np.ndarray) -> None:
+    """Raise for a frame's parameters that are not finite or beyond `MAX_PARAMETER`.
+
+    Raises:
+        InputError: Always, naming the frame and what is wrong.
+    """
+    if not np.isfinite(p).all():
+        raise InputError(f"frame {name!r} has NaN or infinite parameters")
+    raise InputError(
+        f"frame {name!r} has a parameter of magnitude {np.abs(p).max():.3g}, beyond the "
+        f"{MAX_PARAMETER:g} a task may have (finite but huge values overflow the model's "
+        "arithmetic)"
+    )
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     """The frames a skill declares and its dimension; turns queries into frames.
@@ -273,7 +285,7 @@ class TaskSpec:
         """Build from `(name, layout)` pairs."""
         return cls(tuple(FrameSpec(n, lay) for n, lay in pairs), dim)
 
-    @property
+    @cached_property
     def names(self) -> tuple[str, ...]:
         """Frame names in order."""
         return tuple(f.name for f in self.frames)
@@ -344,7 +356,7 @@ class TaskSpec:
                 f"task parameters must name exactly the frames {list(self.names)}; "
                 f"missing {missing}, unexpected {extra}"
             )
-        As, bs, n = [], [], None
+        rows, n = [], None
         for f in self.frames:
             layout = LAYOUTS[f.layout]
             p = np.atleast_2d(np.asarray(params[f.name], dtype=float))
@@ -353,18 +365,15 @@ class TaskSpec:
                     f"frame {f.name!r} ({f.layout}) needs {layout.width} values "
                     f"({', '.join(layout.fields)}), got shape {np.shape(params[f.name])}"
                 )
-            if not np.isfinite(p).all():
-                raise InputError(f"frame {f.name!r} has NaN or infinite parameters")
-            if np.abs(p).max(initial=0.0) > MAX_PARAMETER:
-                raise InputError(
-                    f"frame {f.name!r} has a parameter of magnitude "
-                    f"{np.abs(p).max():.3g}, beyond the {MAX_PARAMETER:g} a task may have "
-                    "(finite but huge values overflow the model's arithmetic)"
-                )
+            # One test for the usual parameters: NaN fails `<=` as infinities do.
+            if not (np.abs(p) <= MAX_PARAMETER).all():
+                _refuse_values(f.name, p)
             if n is not None and len(p) != n:
                 raise InputError(f"frame {f.name!r} has {len(p)} rows, the others {n}")
             n = len(p)
-            A, b = layout.frames(p, self.dim)
-            As.append(A)
-            bs.append(b)
-        return np.stack(As, axis=1), np.stack(bs, axis=1)
+            rows.append(p)
+        A = np.zeros((n, len(rows), self.dim, self.dim))
+        b = np.zeros((n, len(rows), self.dim))
+        for k, (f, p) in enumerate(zip(self.frames, rows, strict=True)):
+            LAYOUTS[f.layout].fill(p, A[:, k], b[:, k])
+        return A, b

@@ -32,7 +32,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import zenoh
@@ -74,6 +74,14 @@ def _unreachable(config: zenoh.Config, exc: zenoh.ZError) -> str:
     reason = re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(exc).strip())
     # Zenoh's usual reason only repeats the endpoints; any other is worth saying.
     return message if reason.startswith("Unable to connect") else f"{message} ({reason})"
+
+
+class _Route(NamedTuple):
+    """Where the queries of one key go, declared once (`SkillClient._route`)."""
+
+    querier: zenoh.Querier
+    key: str  # the key asked: the plain one, or on one server's own prefix
+    server: str  # whom its answers count for (`SkillClient.answered`)
 
 
 class _Replicas:
@@ -183,7 +191,7 @@ class SkillClient:
             except zenoh.ZError as exc:  # a client-mode session needs a peer or router up
                 raise WireError(ErrorCode.NO_SERVER, _unreachable(config, exc)) from None
         self.session = session
-        self._queriers: dict[str, zenoh.Querier] = {}
+        self._routes: dict[tuple[str, str | None], _Route] = {}  # (key, server) → route
         self._lock = threading.Lock()
         self.answered: Counter[str] = Counter()
         self._replicas = _Replicas(session, self.keys) if spread else None
@@ -233,11 +241,11 @@ class SkillClient:
         if not self.session.is_closed():
             if self._replicas is not None:
                 self._replicas.close()
-            for querier in self._queriers.values():
-                querier.undeclare()
+            for route in self._routes.values():
+                route.querier.undeclare()
             if self._owned:
                 self.session.close()
-        self._queriers.clear()
+        self._routes.clear()
 
     # ------------------------------------------------------------------ calls
     def skills(self) -> list[dict[str, Any]]:
@@ -334,14 +342,14 @@ class SkillClient:
         server = self._replicas.pick() if spreads else None  # type: ignore[union-attr]
         if server is not None:
             try:
-                return self._get_once(self.keys.on_server(server, key), payload, server)
+                return self._get_once(self._route(key, server), payload)
             except WireError as exc:
                 if exc.code not in (ErrorCode.NO_SERVER, ErrorCode.TIMEOUT):
                     raise
                 self._replicas.shun(server)  # type: ignore[union-attr]
                 if exc.code is ErrorCode.TIMEOUT:
                     raise  # asked again (retries), it goes to another server
-        return self._get_once(key, payload, self._addressed(key))
+        return self._get_once(self._route(key, None), payload)
 
     def _addressed(self, key: str) -> str:
         """The server a key addresses (`<ns>/servers/<id>/...`), else `ANY_SERVER`."""
@@ -351,21 +359,31 @@ class SkillClient:
         server, _, rest = key[len(prefix) :].partition("/")
         return server if server and rest else ANY_SERVER
 
-    def _get_once(self, key: str, payload: bytes | None, server: str) -> dict[str, Any]:
-        # A declared querier per key: a bare `session.get` declares one on every call,
-        # which costs about as much as the loopback round trip itself.
-        querier = self._queriers.get(key)
-        if querier is None:
+    def _route(self, key: str, server: str | None) -> _Route:
+        """The route of `key`, on `server`'s own prefix unless `None`, declared once.
+
+        A declared querier per key: a bare `session.get` declares one on every call, which
+        costs about as much as the loopback round trip itself.
+        """
+        route = self._routes.get((key, server))
+        if route is None:
             with self._lock:
-                querier = self._queriers.get(key)
-                if querier is None:
-                    querier = self.session.declare_querier(key, timeout=self.timeout)
-                    self._queriers[key] = querier
-        replies = querier.get(payload=payload, encoding=_ENCODING if payload is not None else None)
+                route = self._routes.get((key, server))
+                if route is None:
+                    target = key if server is None else self.keys.on_server(server, key)
+                    querier = self.session.declare_querier(target, timeout=self.timeout)
+                    route = _Route(querier, target, server or self._addressed(key))
+                    self._routes[(key, server)] = route
+        return route
+
+    def _get_once(self, route: _Route, payload: bytes | None) -> dict[str, Any]:
+        replies = route.querier.get(
+            payload=payload, encoding=_ENCODING if payload is not None else None
+        )
         for reply in replies:
             with self._lock:
-                self.answered[server] += 1
+                self.answered[route.server] += 1
             if reply.ok is not None:
                 return unpack(reply.ok.payload.to_bytes(), max_bytes=1 << 31)
             raise WireError.from_payload(reply.err.payload.to_bytes())
-        raise WireError(ErrorCode.NO_SERVER, f"no skill server answers on {key!r}")
+        raise WireError(ErrorCode.NO_SERVER, f"no skill server answers on {route.key!r}")

@@ -142,7 +142,7 @@ class _Job:
     kind: str  # "list", "info", "generate" or "handler:<key expression>"
     query: Any  # zenoh.Query
     key: str  # as `<namespace>/skills/...`, also when asked on this server's own prefix
-    reply_key: str  # the query's key, which the reply must be on
+    reply_key: zenoh.KeyExpr  # the query's key, which the reply must be on (parsed once)
     request: GenerateRequest | None = None  # decoded already (on the callback thread)
 
 
@@ -324,8 +324,8 @@ class SkillServer:
                         ),
                     )
                     return
-                key = str(query.key_expr)
-                job = _Job(kind, query, self.keys.off_server(key), key)
+                key_expr = query.key_expr
+                job = _Job(kind, query, self.keys.off_server(str(key_expr)), key_expr)
                 if kind == "generate" and before == 0 and self._quick(job):
                     self._answer_all([job])
                 else:

@@ -71,7 +71,8 @@ MAX_CANDIDATES = 2**31 - 1
 MAX_COMPUTE_MS = 3_600_000.0
 # Skill and robot names end up inside key expressions (and folder names): no '/', '*', '$'.
 
-_DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "<i4": np.int32}
+_DTYPES = {name: np.dtype(name) for name in ("<f8", "<f4", "<i8", "<i4")}
+_ARRAY_KEYS = frozenset({"dtype", "shape", "data"})
 
 
 class ErrorCode(str, Enum):
@@ -219,7 +220,7 @@ def decode_array(
             raise _bad(f"{name}: a list must hold numbers only")
         a = np.array(obj, dtype=float)
     elif isinstance(obj, Mapping):
-        if set(obj) != {"dtype", "shape", "data"}:
+        if obj.keys() != _ARRAY_KEYS:
             raise _bad(f"{name}: an array map has exactly the keys dtype, shape, data")
         dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
         if dtype not in _DTYPES:
@@ -233,7 +234,7 @@ def decode_array(
         if not isinstance(data, bytes):
             raise _bad(f"{name}: data must be msgpack bin, got {type(data).__name__}")
         size = math.prod(shape)
-        itemsize = np.dtype(_DTYPES[dtype]).itemsize
+        itemsize = _DTYPES[dtype].itemsize
         if max_size is not None and size > max_size:
             raise _bad(f"{name}: {size} elements exceed the limit of {max_size}")
         if len(data) != size * itemsize:

@@ -57,6 +57,7 @@ import dataclasses
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -316,15 +317,15 @@ class SkillSpec:
             if self.check.scene != self.scene:
                 raise ConfigError("check: kind 'scene' checks a scene other than the skill's")
 
-    @property
+    @cached_property  # built once: every query turns its parameters into frames with it
     def task(self) -> TaskSpec:
         """The frames and dimension, which turn task parameters into frames."""
         return TaskSpec(tuple(self.frames), self.dim)
 
-    @property
+    @cached_property
     def frame_names(self) -> tuple[str, ...]:
         """Frame names in model order."""
-        return tuple(f.name for f in self.frames)
+        return self.task.names
 
     def trained_as(self, kind: str, settings: Mapping[str, Any] | None = None) -> SkillSpec:
         """This skill with a model of `kind`: its own settings where that is its kind.
