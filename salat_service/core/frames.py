@@ -341,7 +341,8 @@ class TaskSpec:
                 concatenated query rows.
 
         Returns:
-            `A: (N, K, D, D)` and `b: (N, K, D)`.
+            `A: (N, K, D, D)` and `b: (N, K, D)`: rotations and finite origins by
+            construction, frames that pass `check_frames`.
 
         Raises:
             InputError: Missing, extra or mis-sized frames, non-finite values, or values

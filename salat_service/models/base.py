@@ -172,18 +172,23 @@ class SkillModel(ABC):
         self._fit(x, to_local(x, A, b), A, b, progress or (lambda _: None), score)
         return self
 
-    def generate(self, A: Any, b: Any, *, n_steps: int | None = None) -> Generation:
+    def generate(
+        self, A: Any, b: Any, *, n_steps: int | None = None, checked: bool = False
+    ) -> Generation:
         """Generate the model's mean trajectory for each query.
 
         Args:
             A: `(M, K, D, D)` frame rotations of the queries.
             b: `(M, K, D)` frame origins [unit].
             n_steps: Points per trajectory; default the training T.
+            checked: The frames passed `check_frames` already (as those of
+                `TaskSpec.frames_from_params` do by construction): only their K and D are
+                compared with the model's, their values are not checked again.
 
         Returns:
             A `Generation` with `trajectories (M, n_steps, D)`.
         """
-        A, b = self._check_query(A, b)
+        A, b = self._check_query(A, b, checked)
         return self._resampled(self._generate(A, b), n_steps)
 
     def sample(
@@ -285,11 +290,14 @@ class SkillModel(ABC):
         if not self.is_fitted:
             raise NotFittedError(f"this {self.kind} model is not fitted; call fit() or load()")
 
-    def _check_query(self, A: Any, b: Any) -> tuple[np.ndarray, np.ndarray]:
+    def _check_query(self, A: Any, b: Any, checked: bool = False) -> tuple[np.ndarray, np.ndarray]:
         self._require_fitted()
         A = np.asarray(A, dtype=float)
         b = np.asarray(b, dtype=float)
-        check_frames(A, b, n_frames=self.n_frames_, dim=self.dim_)
+        k, d = self.n_frames_, self.dim_
+        # Frames of another K or D get `check_frames`'s error, checked or not.
+        if not (checked and A.shape[1:] == (k, d, d) and b.shape[1:] == (k, d)):
+            check_frames(A, b, n_frames=k, dim=d)
         return A, b
 
     def _resampled(self, gen: Generation, n_steps: int | None) -> Generation:

@@ -278,7 +278,9 @@ class SkillService:
                 groups.setdefault(req.n_steps or spec.n_steps, []).append(i)
         for n_steps, idx in groups.items():
             try:
-                gen = mv.model.generate(*_joined([frames[i] for i in idx]), n_steps=n_steps)
+                A, b = _joined([frames[i] for i in idx])
+                # Built by `frames_from_params` (`_validated`): checked once, not twice.
+                gen = mv.model.generate(A, b, n_steps=n_steps, checked=True)
             except Exception as exc:
                 for i in idx:
                     out[i] = to_wire_error(exc)

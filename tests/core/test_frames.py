@@ -120,6 +120,28 @@ def test_check_frames_rejects_singular_and_non_rotations() -> None:
         check_frames(A[0], b)
 
 
+def test_check_frames_names_nan_before_the_rotation() -> None:
+    A = np.tile(np.eye(2), (1, 2, 1, 1))
+    b = np.zeros((1, 2, 2))
+    nan_A = A.copy()
+    nan_A[0, 1, 1, 0] = np.nan
+    with pytest.raises(InputError, match="NaN or infinite"):
+        check_frames(nan_A, b)
+    nan_b = b.copy()
+    nan_b[0, 0, 1] = np.inf
+    with pytest.raises(InputError, match="NaN or infinite"):
+        check_frames(A, nan_b)
+
+
+@pytest.mark.parametrize("task", [DOCKER, OBSTACLE, PROFILE], ids=["docker", "obstacle", "3d"])
+def test_frames_from_params_pass_check_frames(task: TaskSpec) -> None:
+    # The service generates from them with `checked=True`: they must need no check.
+    rng = np.random.default_rng(3)
+    rows = rng.uniform(-1e6, 1e6, size=(200, task.width))
+    A, b = task.frames_from_params(rows)
+    check_frames(A, b, n_frames=len(task.frames), dim=task.dim)
+
+
 def test_layout_table_is_complete() -> None:
     assert set(LAYOUTS) == {"pose2d", "position2d", "position3d", "pose3d"}
     assert [LAYOUTS[n].width for n in ("pose2d", "position2d", "position3d", "pose3d")] == [

@@ -164,6 +164,20 @@ def test_bad_query_raises(fitted: SkillModel, synthetic_task: SyntheticTask, cas
         fitted.generate(bad_A, bad_b)
 
 
+@pytest.mark.parametrize("case", ["three frames", "3D frames", "origins do not match"])
+def test_checked_frames_of_another_shape_raise(
+    fitted: SkillModel, synthetic_task: SyntheticTask, case: str
+) -> None:
+    # `checked` skips the values' check only: frames the model cannot take still raise.
+    A, b = synthetic_task.frames(draw_queries(3, seed=15))
+    np.testing.assert_array_equal(
+        fitted.generate(A, b, checked=True).trajectories, fitted.generate(A, b).trajectories
+    )
+    bad_A, bad_b, error = _bad_queries(A, b)[case]
+    with pytest.raises(error):
+        fitted.generate(bad_A, bad_b, checked=True)
+
+
 @pytest.mark.parametrize("case", ["2D array", "NaN point", "infinite point", "frames for fewer"])
 def test_bad_demonstrations_raise(kind: str, synthetic_task: SyntheticTask, case: str) -> None:
     t = synthetic_task
