@@ -357,8 +357,8 @@ class TaskSpec:
                 f"task parameters must name exactly the frames {list(self.names)}; "
                 f"missing {missing}, unexpected {extra}"
             )
-        rows, n = [], None
-        for f in self.frames:
+        A = b = None  # allocated once the first frame gives N
+        for k, f in enumerate(self.frames):
             layout = LAYOUTS[f.layout]
             p = np.atleast_2d(np.asarray(params[f.name], dtype=float))
             if p.ndim != 2 or p.shape[1] != layout.width:
@@ -369,12 +369,10 @@ class TaskSpec:
             # One test for the usual parameters: NaN fails `<=` as infinities do.
             if not (np.abs(p) <= MAX_PARAMETER).all():
                 _refuse_values(f.name, p)
-            if n is not None and len(p) != n:
-                raise InputError(f"frame {f.name!r} has {len(p)} rows, the others {n}")
-            n = len(p)
-            rows.append(p)
-        A = np.zeros((n, len(rows), self.dim, self.dim))
-        b = np.zeros((n, len(rows), self.dim))
-        for k, (f, p) in enumerate(zip(self.frames, rows, strict=True)):
-            LAYOUTS[f.layout].fill(p, A[:, k], b[:, k])
+            if A is None:
+                A = np.zeros((len(p), len(self.frames), self.dim, self.dim))
+                b = np.zeros((len(p), len(self.frames), self.dim))
+            elif len(p) != len(A):
+                raise InputError(f"frame {f.name!r} has {len(p)} rows, the others {len(A)}")
+            layout.fill(p, A[:, k], b[:, k])
         return A, b
