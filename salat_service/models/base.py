@@ -182,8 +182,8 @@ class SkillModel(ABC):
             b: `(M, K, D)` frame origins [unit].
             n_steps: Points per trajectory; default the training T.
             checked: The frames passed `check_frames` already (as those of
-                `TaskSpec.frames_from_params` do by construction): only their K and D are
-                compared with the model's, their values are not checked again.
+                `TaskSpec.frames_from_params` do by construction): only their shapes are
+                compared with the model's K and D, their values are not checked again.
 
         Returns:
             A `Generation` with `trajectories (M, n_steps, D)`.
@@ -295,8 +295,8 @@ class SkillModel(ABC):
         A = np.asarray(A, dtype=float)
         b = np.asarray(b, dtype=float)
         k, d = self.n_frames_, self.dim_
-        # Frames of another K or D get `check_frames`'s error, checked or not.
-        if not (checked and A.shape[1:] == (k, d, d) and b.shape[1:] == (k, d)):
+        # Frames of other shapes (K, D, or N of A and b) get `check_frames`'s error.
+        if not (checked and A.shape[1:] == (k, d, d) and b.shape == A.shape[:-1]):
             check_frames(A, b, n_frames=k, dim=d)
         return A, b
 

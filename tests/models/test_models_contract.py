@@ -176,6 +176,8 @@ def test_checked_frames_of_another_shape_raise(
     bad_A, bad_b, error = _bad_queries(A, b)[case]
     with pytest.raises(error):
         fitted.generate(bad_A, bad_b, checked=True)
+    with pytest.raises(InputError, match="to match the rotations"):
+        fitted.generate(A, b[:-1], checked=True)
 
 
 @pytest.mark.parametrize("case", ["2D array", "NaN point", "infinite point", "frames for fewer"])
