@@ -133,7 +133,12 @@ def test_check_frames_names_nan_before_the_rotation() -> None:
         check_frames(A, nan_b)
 
 
-@pytest.mark.parametrize("task", [DOCKER, OBSTACLE, PROFILE], ids=["docker", "obstacle", "3d"])
+POINTS_3D = TaskSpec.from_pairs([("p", "position3d"), ("q", "position2d")], dim=3)
+
+
+@pytest.mark.parametrize(
+    "task", [DOCKER, OBSTACLE, PROFILE, POINTS_3D], ids=["docker", "obstacle", "3d", "points"]
+)
 def test_frames_from_params_pass_check_frames(task: TaskSpec) -> None:
     # The service generates from them with `checked=True`: they must need no check.
     rng = np.random.default_rng(3)
