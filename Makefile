@@ -4,10 +4,13 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
+# --no-compile: Python compiles a module when it is first imported, so the thousands of
+# modules of torch and the rest that never are cost nothing (docs/benchmarks.md, "Time to
+# ready").
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[test,plot,console]'
+	$(BIN)/python -m pip install --quiet --no-compile -c constraints.txt -e '.[test,plot,console]'
 	touch $(STAMP)
 
 .PHONY: setup run test lint format bench

@@ -5,7 +5,8 @@
 fits a SALaT model on random-walk demonstrations of that shape with a fixed number of
 epochs per stage (no early stopping) and prints, per stage, the wall-clock and CPU
 seconds per epoch (CPU: this process's, which a busy machine inflates less than the wall
-clock). An epoch's cost depends on the shapes and settings, not on the data. The module
+clock) and the minor page faults per epoch (memory the kernel handed the process anew).
+An epoch's cost depends on the shapes and settings, not on the data. The module
 uses only the public model API, so that the same file times an older checkout:
 `PYTHONPATH=<checkout> python salat_service/models/stage_timing.py`.
 """
@@ -13,6 +14,7 @@ uses only the public model API, so that the same file times an older checkout:
 from __future__ import annotations
 
 import argparse
+import resource
 import time
 from collections.abc import Sequence
 
@@ -25,8 +27,8 @@ __all__ = ["stage_seconds"]
 
 def stage_seconds(
     n_frames: int, n_demos: int, n_steps: int, epochs: int, settings: dict
-) -> dict[str, tuple[int, float, float]]:
-    """Epochs and wall / CPU seconds per epoch of each stage of one SALaT fit.
+) -> dict[str, tuple[int, float, float, float]]:
+    """Epochs, wall / CPU seconds and minor page faults per epoch of each stage of a fit.
 
     Args:
         n_frames: K.
@@ -36,18 +38,19 @@ def stage_seconds(
         settings: Further SALaT settings (e.g. `restarts`, `threads`).
 
     Returns:
-        Stage name → (epochs timed, wall seconds per epoch, CPU seconds per epoch),
-        timed from the stage's first progress event to its last.
+        Stage name → (epochs timed, wall seconds, CPU seconds and minor page faults per
+        epoch), from the stage's first progress event to its last.
     """
     rng = np.random.default_rng(0)
     x = np.cumsum(rng.normal(size=(n_demos, n_steps, 2)), axis=1)
     A = np.tile(np.eye(2), (n_demos, n_frames, 1, 1))
     b = rng.normal(size=(n_demos, n_frames, 2))
-    marks: dict[str, list[tuple[int, float, float]]] = {}
+    marks: dict[str, list[tuple[int, float, float, int]]] = {}
 
     def mark(event: Progress) -> None:
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         marks.setdefault(event.stage, []).append(
-            (event.step, time.perf_counter(), time.process_time())
+            (event.step, time.perf_counter(), time.process_time(), faults)
         )
 
     every = {"flow_epochs": epochs, "attention_epochs": epochs, "joint_epochs": epochs}
@@ -55,9 +58,9 @@ def stage_seconds(
     model.fit(x, A, b, progress=mark)
     out = {}
     for stage, events in marks.items():
-        (s0, w0, c0), (s1, w1, c1) = events[0], events[-1]
+        (s0, *first), (s1, *last) = events[0], events[-1]
         if s1 > s0:
-            out[stage] = (s1 - s0, (w1 - w0) / (s1 - s0), (c1 - c0) / (s1 - s0))
+            out[stage] = (s1 - s0, *((b - a) / (s1 - s0) for a, b in zip(first, last, strict=True)))
     return out
 
 
@@ -74,8 +77,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     settings = {"restarts": args.restarts, "threads": args.threads}
     timed = stage_seconds(args.frames, args.demos, args.steps, args.epochs, settings)
     print(f"K={args.frames} N={args.demos} T={args.steps} restarts={args.restarts}")
-    for stage, (n, wall, cpu) in timed.items():
-        print(f"{stage:20s} {n:5d} epochs  {wall:.4f} s/epoch wall  {cpu:.4f} s/epoch CPU")
+    for stage, (n, wall, cpu, faults) in timed.items():
+        print(
+            f"{stage:20s} {n:5d} epochs  {wall:.4f} s/epoch wall  {cpu:.4f} s/epoch CPU  "
+            f"{faults:7.0f} page faults/epoch"
+        )
 
 
 if __name__ == "__main__":

@@ -12,6 +12,8 @@ that keep the best run.
 from __future__ import annotations
 
 import copy
+import ctypes
+import functools
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -23,6 +25,7 @@ from ..errors import InputError
 from .base import Progress, ProgressCallback
 
 __all__ = [
+    "keep_freed_memory",
     "load_module_arrays",
     "module_arrays",
     "restart_seed",
@@ -41,9 +44,44 @@ def torch_dtype(name: str) -> torch.dtype:
     return getattr(torch, name)
 
 
+# mallopt's parameters (glibc's malloc.h) and the largest mmap threshold it accepts on a
+# 64-bit machine (half its 64 MiB heap size).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_MAX = 32 * 2**20
+_TRIM_THRESHOLD = 2**30
+
+
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Let this process reuse the memory of freed tensors below 32 MiB (glibc), for good.
+
+    An epoch allocates and frees the same buffers of a few MiB again and again (the
+    recurrences' gates and gradients). By default glibc returns such blocks to the kernel
+    when they are freed, so every epoch page-faults them in again, zeroed by the kernel:
+    about 11 500 minor faults per docker-obstacle flow epoch, 40 % of its time
+    (docs/benchmarks.md, "Training speed"). With these settings the blocks stay on the
+    heap and are reused, and the heap is not trimmed below 1 GiB of free memory: the
+    process keeps its peak heap. Numbers are computed exactly as before (torch aligns its
+    buffers itself).
+
+    Returns:
+        Whether the C library took the settings: False where it is not glibc.
+    """
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc (e.g. musl): its defaults stay
+        return False
+    took = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX) == 1
+    return mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1 and took
+
+
 @contextmanager
 def torch_session(threads: int, seed: int) -> Iterator[None]:
-    """Seed torch's generator and set its thread count, restoring both afterwards."""
+    """Seed torch's generator and set its thread count, restoring both afterwards.
+
+    A training process keeps freed memory for reuse from then on (`keep_freed_memory`).
+    """
+    keep_freed_memory()
     old = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:

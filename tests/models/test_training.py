@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -150,3 +153,42 @@ def test_stacked_runs_train_their_own_weights() -> None:
         stacked.weight.mul_(2.0)
     unstack_runs(stacked, nets, axes)
     torch.testing.assert_close(torch.cat([n.weight for n in nets]), stacked.weight)
+
+
+# Run in a fresh process: the setting is process-wide and other tests' fits have made it.
+_FAULTS_PER_EPOCH = """
+import resource, sys, torch
+from salat_service.models.flows import RecurrentRealNVP
+from salat_service.models.prior import GPPrior
+from salat_service.models.training import keep_freed_memory
+
+torch.set_num_threads(1)
+flow, prior = RecurrentRealNVP(9, 2, 20, n_steps=30), GPPrior(30)
+y = torch.randn(50, 9, 30, 2).cumsum(dim=2)
+opt = torch.optim.Adam(flow.parameters())
+
+def faults_per_epoch(epochs=10):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(epochs):
+        opt.zero_grad()
+        z, logdet = flow(y)
+        (-(prior.log_prob(z.double()) + logdet).mean()).backward()
+        opt.step()
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / epochs
+
+faults_per_epoch()  # warm-up: first allocations
+default = faults_per_epoch()
+took = keep_freed_memory()
+faults_per_epoch()
+print(default, faults_per_epoch(), took)
+"""
+
+
+def test_kept_freed_memory_spares_a_flow_epoch_its_page_faults() -> None:
+    out = subprocess.run(
+        [sys.executable, "-c", _FAULTS_PER_EPOCH], capture_output=True, text=True, check=True
+    ).stdout.split()
+    default, kept, took = float(out[0]), float(out[1]), out[2]
+    assert took == "True"  # glibc, as on every machine this runs on
+    assert default > 1000  # the buffers of every epoch come from the kernel anew
+    assert kept < default / 10
