@@ -58,10 +58,10 @@ def keep_freed_memory() -> bool:
     An epoch allocates and frees the same buffers of a few MiB again and again (the
     recurrences' gates and gradients). By default glibc returns such blocks to the kernel
     when they are freed, so every epoch page-faults them in again, zeroed by the kernel:
-    about 11 500 minor faults per docker-obstacle flow epoch, 40 % of its time
-    (docs/benchmarks.md, "Training speed"). With these settings the blocks stay on the
-    heap and are reused, and the heap is not trimmed below 1 GiB of free memory: the
-    process keeps its peak heap. Numbers are computed exactly as before (torch aligns its
+    about 8 000 minor faults per docker-obstacle flow epoch, which took 0.080 s with them
+    and 0.051 s without (`stage_timing`; docs/benchmarks.md, "Training speed"). With these
+    settings the blocks stay on the heap and are reused, and the heap is not trimmed below
+    1 GiB of free memory: the process keeps its peak heap. Numbers are computed exactly as before (torch aligns its
     buffers itself).
 
     Returns:
