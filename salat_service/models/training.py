@@ -61,8 +61,8 @@ def keep_freed_memory() -> bool:
     about 8 000 minor faults per docker-obstacle flow epoch, which took 0.080 s with them
     and 0.051 s without (`stage_timing`; docs/benchmarks.md, "Training speed"). With these
     settings the blocks stay on the heap and are reused, and the heap is not trimmed below
-    1 GiB of free memory: the process keeps its peak heap. Numbers are computed exactly as before (torch aligns its
-    buffers itself).
+    1 GiB of free memory: the process keeps its peak heap. Numbers are computed exactly as
+    before (torch aligns its buffers itself).
 
     Returns:
         Whether the C library took the settings: False where it is not glibc.
