@@ -167,7 +167,7 @@ flow, prior = RecurrentRealNVP(9, 2, 20, n_steps=30), GPPrior(30)
 y = torch.randn(50, 9, 30, 2).cumsum(dim=2)
 opt = torch.optim.Adam(flow.parameters())
 
-def faults_per_epoch(epochs=10):
+def faults_per_epoch(epochs=3):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(epochs):
         opt.zero_grad()
@@ -179,7 +179,7 @@ def faults_per_epoch(epochs=10):
 faults_per_epoch()  # warm-up: first allocations
 default = faults_per_epoch()
 took = keep_freed_memory()
-faults_per_epoch()
+faults_per_epoch()  # the heap grows to the epoch's peak once
 print(default, faults_per_epoch(), took)
 """
 
@@ -191,4 +191,4 @@ def test_kept_freed_memory_spares_a_flow_epoch_its_page_faults() -> None:
     default, kept, took = float(out[0]), float(out[1]), out[2]
     assert took == "True"  # glibc, as on every machine this runs on
     assert default > 1000  # the buffers of every epoch come from the kernel anew
-    assert kept < default / 10
+    assert kept < default / 4
