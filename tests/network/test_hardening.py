@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -353,8 +352,13 @@ def _training_children(pid: int) -> list[int]:
 
 
 def test_the_training_child_dies_with_a_killed_server_and_its_folder_is_cleaned(
-    tmp_path: Path,
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    # The server's own temporary folder: a training started by a test on another worker
+    # removes stale folders from the shared one, this one's too once its server is killed.
+    private = tmp_path / "tmp"
+    private.mkdir()
+    monkeypatch.setenv("TMPDIR", str(private))
     slow = {
         **LINE,
         "model": {"kind": "salat", "settings": {"flow_epochs": 100000, "restarts": 1}},
@@ -373,7 +377,7 @@ def test_the_training_child_dies_with_a_killed_server_and_its_folder_is_cleaned(
                 assert time.monotonic() < deadline, client.skills()
                 time.sleep(0.2)
         (child,) = _training_children(proc.pid)
-        folders = list(Path(tempfile.gettempdir()).glob(f"salat-train-{proc.pid}-*"))
+        folders = list(private.glob(f"salat-train-{proc.pid}-*"))
         assert len(folders) == 1
         proc.kill()
         proc.wait(timeout=10)
@@ -382,7 +386,7 @@ def test_the_training_child_dies_with_a_killed_server_and_its_folder_is_cleaned(
             assert time.monotonic() < deadline, "the training child outlived its server"
             time.sleep(0.1)
         assert folders[0].exists()  # nobody was left to remove it ...
-        assert folders[0] in remove_stale_training_dirs()  # ... until the next training
+        assert folders[0] in remove_stale_training_dirs(private)  # ... until the next training
         assert not folders[0].exists()
     finally:
         if proc.poll() is None:
