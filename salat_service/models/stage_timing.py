@@ -60,7 +60,8 @@ def stage_seconds(
     for stage, events in marks.items():
         (s0, *first), (s1, *last) = events[0], events[-1]
         if s1 > s0:
-            out[stage] = (s1 - s0, *((b - a) / (s1 - s0) for a, b in zip(first, last, strict=True)))
+            per_epoch = ((end - start) / (s1 - s0) for start, end in zip(first, last, strict=True))
+            out[stage] = (s1 - s0, *per_epoch)
     return out
 
 
