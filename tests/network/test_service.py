@@ -11,7 +11,7 @@ from helpers.service import line_demos, line_spec
 
 from salat_service.core import docker
 from salat_service.core.demos import resample
-from salat_service.network.service import SkillService
+from salat_service.network.service import SkillService, _times
 from salat_service.network.wire import ErrorCode, GenerateRequest, WireError
 from salat_service.skills.checkers import resolve_checker
 from salat_service.skills.library import SkillLibrary
@@ -153,3 +153,11 @@ def test_list_reports_states(tmp_path: Path) -> None:
     skills = {s["name"]: s for s in SkillService(lib).list_skills()["skills"]}
     assert skills["line"]["state"] == "ready" and skills["line"]["version"] == 1
     assert skills["idle"]["state"] == "queued" and skills["idle"]["training"]["state"] == "queued"
+
+
+@pytest.mark.parametrize("duration", [5.0, 8.0, 0.3, 1e-3, 17.25])
+@pytest.mark.parametrize("n_steps", [2, 3, 30, 100, 997])
+def test_answer_times_are_linspace_bit_for_bit(duration: float, n_steps: int) -> None:
+    times = _times(line_spec(), GenerateRequest(params={}, duration=duration), n_steps)
+    np.testing.assert_array_equal(times, np.linspace(0.0, duration, n_steps))
+    assert times.tobytes() == np.linspace(0.0, duration, n_steps).tobytes()
