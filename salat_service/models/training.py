@@ -133,15 +133,14 @@ def train(
         InputError: A training run's loss became NaN or infinite.
     """
     pairs = list(zip(parameters, run_axes or [0] * len(parameters), strict=True))
-    opt = torch.optim.Adam(parameters, lr=lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=0.01 * lr)
+    opt = _Adam(parameters)
     every = max(1, epochs // 100)
     best: list[float] = []
     since: list[int] = []
     kept: dict[int, list[torch.Tensor]] = {}  # stopped run → its weights at that epoch
     final: list[float] = []
     mask: torch.Tensor | None = None
-    for step in range(1, epochs + 1):
+    for step, rate in enumerate(_cosine_rates(lr, epochs), start=1):
         opt.zero_grad()
         losses = loss_fn().reshape(-1)
         values = losses.tolist()
@@ -157,8 +156,7 @@ def train(
                     "check the demonstrations or lower the learning rate"
                 )
         (losses * mask).sum().backward()
-        opt.step()
-        sched.step()
+        opt.step(rate)
         stopped = []
         for r in active:
             final[r] = values[r]
@@ -180,6 +178,61 @@ def train(
         for (p, axis), w in zip(pairs, weights, strict=True):
             _run_part(p, axis, r, len(final)).copy_(w)
     return np.array(final)
+
+
+class _Adam:
+    """`torch.optim.Adam` with its defaults, the same arithmetic in the same order.
+
+    Betas (0.9, 0.999), eps 1e-8, no weight decay, as torch's single-tensor path computes
+    them on the CPU: the same models, bit for bit (`tests/models/test_training.py`). Its
+    own, because `torch.optim.Optimizer` imports `torch._dynamo` on construction, which
+    takes seconds in every training process (docs/benchmarks.md, "Training speed").
+
+    Args:
+        parameters: The weights to update.
+    """
+
+    _BETA1, _BETA2, _EPS = 0.9, 0.999, 1e-8
+
+    def __init__(self, parameters: list[torch.nn.Parameter]) -> None:
+        self.parameters = parameters
+        self.exp_avg = [torch.zeros_like(p) for p in parameters]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in parameters]
+        self.steps = 0
+
+    def zero_grad(self) -> None:
+        """Drop the gradients (as `set_to_none=True`): the next backward pass writes anew."""
+        for p in self.parameters:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self, lr: float) -> None:
+        """One update with learning rate `lr` from the gradients in `.grad`."""
+        self.steps += 1
+        # torch counts steps in a float tensor and reads them back as a Python float.
+        step = float(self.steps)
+        step_size = lr / (1 - self._BETA1**step)
+        correction2_sqrt = (1 - self._BETA2**step) ** 0.5
+        for p, m, v in zip(self.parameters, self.exp_avg, self.exp_avg_sq, strict=True):
+            grad = p.grad
+            m.lerp_(grad, 1 - self._BETA1)
+            v.mul_(self._BETA2).addcmul_(grad, grad, value=1 - self._BETA2)
+            denom = (v.sqrt() / correction2_sqrt).add_(self._EPS)
+            p.addcdiv_(m, denom, value=-step_size)
+
+
+def _cosine_rates(lr: float, epochs: int) -> Iterator[float]:
+    """The learning rate of each epoch: cosine decay from `lr` to 1 % of it.
+
+    `torch.optim.lr_scheduler.CosineAnnealingLR(T_max=epochs, eta_min=0.01 * lr)`'s
+    recursive form, the same floats: each rate from the one before.
+    """
+    eta_min = 0.01 * lr
+    for epoch in range(1, epochs + 1):
+        yield lr
+        lr = (1 + math.cos(math.pi * epoch / epochs)) / (
+            1 + math.cos(math.pi * (epoch - 1) / epochs)
+        ) * (lr - eta_min) + eta_min
 
 
 def _run_part(p: torch.Tensor, axis: int, run: int, runs: int) -> torch.Tensor:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import subprocess
 import sys
 
@@ -192,3 +193,48 @@ def test_kept_freed_memory_spares_a_flow_epoch_its_page_faults() -> None:
     assert took == "True"  # glibc, as on every machine this runs on
     assert default > 1000  # the buffers of every epoch come from the kernel anew
     assert kept < default / 4
+
+
+def test_training_updates_are_torch_adam_with_cosine_decay_bit_for_bit() -> None:
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 2))
+    ref = copy.deepcopy(net)
+    x, y = torch.randn(16, 3), torch.randn(16, 2)
+    epochs, lr = 40, 0.05
+
+    def loss_of(model: torch.nn.Module) -> torch.Tensor:
+        return (model(x) - y).pow(2).mean()
+
+    train(
+        list(net.parameters()),
+        lambda: loss_of(net),
+        epochs=epochs,
+        lr=lr,
+        patience=epochs,
+        tol=0.0,
+        stage="toy",
+        progress=lambda _: None,
+    )
+    opt = torch.optim.Adam(ref.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=0.01 * lr)
+    for _ in range(epochs):
+        opt.zero_grad()
+        loss_of(ref).backward()
+        opt.step()
+        sched.step()
+    for ours, theirs in zip(net.parameters(), ref.parameters(), strict=True):
+        assert torch.equal(ours, theirs)
+
+
+def test_training_does_not_import_torch_dynamo() -> None:
+    # torch.optim's optimizers import torch._dynamo, seconds in every training process.
+    script = (
+        "import sys, torch\n"
+        "from salat_service.models.training import train\n"
+        "w = torch.nn.Parameter(torch.ones(2))\n"
+        "train([w], lambda: w.pow(2).sum(), epochs=3, lr=0.1, patience=3, tol=0.0,\n"
+        "      stage='toy', progress=lambda _: None)\n"
+        "print('torch._dynamo' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
