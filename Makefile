@@ -7,9 +7,9 @@ STAMP := $(VENV)/.installed
 # --no-compile: Python compiles a module when it is first imported, so the thousands of
 # modules of torch and the rest that never are cost nothing (docs/benchmarks.md, "Time to
 # ready"). It keeps what it compiled only where PYTHONDONTWRITEBYTECODE is unset: our
-# commands unset it, so that every process after the first imports torch from bytecode
-# (about 2 s instead of 4 here; the server's training children and the tests' servers
-# are such processes).
+# commands unset it, so that every process after the first imports torch and the package
+# from bytecode instead of compiling them again (the server's training children and the
+# tests' servers are such processes; docs/benchmarks.md, "The test suite").
 unexport PYTHONDONTWRITEBYTECODE
 
 $(STAMP): pyproject.toml constraints.txt
