@@ -198,7 +198,7 @@ class _Adam:
         self.parameters = parameters
         self.exp_avg = [torch.zeros_like(p) for p in parameters]
         self.exp_avg_sq = [torch.zeros_like(p) for p in parameters]
-        self.steps = 0
+        self.steps = [0] * len(parameters)  # updates of each, as torch counts them
 
     def zero_grad(self) -> None:
         """Drop the gradients (as `set_to_none=True`): the next backward pass writes anew."""
@@ -207,14 +207,21 @@ class _Adam:
 
     @torch.no_grad()
     def step(self, lr: float) -> None:
-        """One update with learning rate `lr` from the gradients in `.grad`."""
-        self.steps += 1
-        # torch counts steps in a float tensor and reads them back as a Python float.
-        step = float(self.steps)
-        step_size = lr / (1 - self._BETA1**step)
-        correction2_sqrt = (1 - self._BETA2**step) ** 0.5
-        for p, m, v in zip(self.parameters, self.exp_avg, self.exp_avg_sq, strict=True):
+        """One update with learning rate `lr` from the gradients in `.grad`.
+
+        A weight without a gradient is left as it is, its step not counted, as in torch.
+        """
+        for i, (p, m, v) in enumerate(
+            zip(self.parameters, self.exp_avg, self.exp_avg_sq, strict=True)
+        ):
             grad = p.grad
+            if grad is None:
+                continue
+            self.steps[i] += 1
+            # torch counts steps in a float tensor and reads them back as a Python float.
+            step = float(self.steps[i])
+            step_size = lr / (1 - self._BETA1**step)
+            correction2_sqrt = (1 - self._BETA2**step) ** 0.5
             m.lerp_(grad, 1 - self._BETA1)
             v.mul_(self._BETA2).addcmul_(grad, grad, value=1 - self._BETA2)
             denom = (v.sqrt() / correction2_sqrt).add_(self._EPS)

@@ -197,17 +197,23 @@ def test_kept_freed_memory_spares_a_flow_epoch_its_page_faults() -> None:
 
 def test_training_updates_are_torch_adam_with_cosine_decay_bit_for_bit() -> None:
     torch.manual_seed(0)
+    # The last layer's bias reaches the loss every third epoch only: no gradient otherwise.
     net = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 2))
     ref = copy.deepcopy(net)
     x, y = torch.randn(16, 3), torch.randn(16, 2)
     epochs, lr = 40, 0.05
 
-    def loss_of(model: torch.nn.Module) -> torch.Tensor:
-        return (model(x) - y).pow(2).mean()
+    def loss_of(model: torch.nn.Module, epoch: int) -> torch.Tensor:
+        out = x @ model[0].weight.T + model[0].bias
+        out = torch.tanh(out) @ model[2].weight.T
+        if epoch % 3 == 0:
+            out = out + model[2].bias
+        return (out - y).pow(2).mean()
 
+    calls = iter(range(epochs))
     train(
         list(net.parameters()),
-        lambda: loss_of(net),
+        lambda: loss_of(net, next(calls)),
         epochs=epochs,
         lr=lr,
         patience=epochs,
@@ -217,9 +223,9 @@ def test_training_updates_are_torch_adam_with_cosine_decay_bit_for_bit() -> None
     )
     opt = torch.optim.Adam(ref.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=0.01 * lr)
-    for _ in range(epochs):
+    for epoch in range(epochs):
         opt.zero_grad()
-        loss_of(ref).backward()
+        loss_of(ref, epoch).backward()
         opt.step()
         sched.step()
     for ours, theirs in zip(net.parameters(), ref.parameters(), strict=True):
