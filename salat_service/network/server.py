@@ -144,6 +144,7 @@ class _Job:
     key: str  # as `<namespace>/skills/...`, also when asked on this server's own prefix
     reply_key: zenoh.KeyExpr  # the query's key, which the reply must be on (parsed once)
     request: GenerateRequest | None = None  # decoded already (on the callback thread)
+    counted_out: bool = False  # no longer waiting or being answered (`SkillServer._count_out`)
 
 
 class _AnswerCosts:
@@ -386,9 +387,16 @@ class SkillServer:
             self._pending += 1
             return before
 
-    def _done(self) -> None:
-        with self._pending_lock:
-            self._pending -= 1
+    def _count_out(self, job: _Job) -> None:
+        """Count an admitted query out, once: its answer is known, if not yet sent.
+
+        Called before the reply goes out, so that a client's next query finds the pool
+        idle and the answer's cost recorded.
+        """
+        if not job.counted_out:
+            job.counted_out = True
+            with self._pending_lock:
+                self._pending -= 1
 
     @staticmethod
     def _refuse(query: zenoh.Query, error: WireError) -> None:
@@ -442,10 +450,10 @@ class SkillServer:
         except Exception:  # a bug in _answer must not kill the worker (or the callback)
             log.exception("failed on a batch")
             for j in batch:
-                self._refuse(j.query, WireError(ErrorCode.INTERNAL, "worker failure"))
+                self._error(j, WireError(ErrorCode.INTERNAL, "worker failure"))
         finally:
-            for _ in batch:
-                self._done()
+            for j in batch:
+                self._count_out(j)
 
     def _answer(self, batch: list[_Job]) -> None:
         generate: dict[str, list[tuple[_Job, GenerateRequest]]] = defaultdict(list)
@@ -471,12 +479,12 @@ class SkillServer:
             started = time.perf_counter()
             results = self.service.generate_batch(skill, requests)
             seconds = time.perf_counter() - started
+            self._time(skill, requests, results, seconds)
             for (job, _), result in zip(items, results, strict=True):
                 if isinstance(result, GenerateReply):
                     self._reply(job, result.to_message())
                 else:
                     self._error(job, result)
-            self._time(skill, requests, results, seconds)
 
     def _time(
         self, skill: str, requests: list[GenerateRequest], results: list, seconds: float
@@ -503,6 +511,7 @@ class SkillServer:
         return unpack(payload.to_bytes())
 
     def _reply(self, job: _Job, message: dict) -> None:
+        self._count_out(job)
         try:
             with job.query as q:
                 q.reply(job.reply_key, pack(message), encoding=_ENCODING)
@@ -512,6 +521,7 @@ class SkillServer:
     def _error(self, job: _Job, exc: BaseException) -> None:
         error = to_wire_error(exc)
         log.debug("%s on %s: %s", error.code.value, job.key, error.message)
+        self._count_out(job)
         self._refuse(job.query, error)
 
 
