@@ -4,18 +4,25 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-# --no-compile: Python compiles a module when it is first imported, so the thousands of
-# modules of torch and the rest that never are cost nothing (docs/benchmarks.md, "Time to
-# ready"). It keeps what it compiled only where PYTHONDONTWRITEBYTECODE is unset: our
-# commands unset it, so that every process after the first imports torch and the package
-# from bytecode instead of compiling them again (the server's training children and the
-# tests' servers are such processes; docs/benchmarks.md, "The test suite").
+# The set-up compiles no bytecode: Python compiles a module when it is first imported, so
+# the thousands of modules of torch and the rest that never are cost nothing
+# (docs/benchmarks.md, "Time to ready"). It keeps what it compiled only where
+# PYTHONDONTWRITEBYTECODE is unset: our commands unset it, so that every process after the
+# first imports torch and the package from bytecode instead of compiling them again (the
+# server's training children and the tests' servers are such processes;
+# docs/benchmarks.md, "The test suite").
 unexport PYTHONDONTWRITEBYTECODE
+
+# uv installs the wheels in parallel, several times faster than pip (docs/benchmarks.md,
+# "Time to ready"). It reads no pip configuration, so pip's local wheels (on this machine
+# the CPU build of torch) are passed on.
+FIND_LINKS ?= $(or $(PIP_FIND_LINKS),$(shell $(PYTHON) -m pip config get global.find-links 2>/dev/null))
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --no-compile -c constraints.txt -e '.[test,plot,console]'
+	$(BIN)/python -m pip install --quiet -c constraints.txt uv
+	$(BIN)/uv pip install --quiet --python $(BIN)/python $(addprefix --find-links ,$(FIND_LINKS)) \
+		-c constraints.txt -e '.[test,plot,console]'
 	touch $(STAMP)
 
 .PHONY: setup run test lint format bench
