@@ -22,10 +22,7 @@ Training runs in a spawned child process at the skill's `[training] priority` (d
 `low`: nice +5; `Retrainer(priority=...)` sets one for every skill; `train_spawned`),
 driven by background threads, `jobs` runs at a time (default 2, so that a first start
 trains two shipped skills at once) and one run of a skill at a time; queries keep being
-answered by the current version. A start queues the trainings that are due costliest
-first on all slots but one, the rest cheapest first (`first_training_order`, by
-`training_cost`), so that the quick skills are ready early and a long training does not
-start last.
+answered by the current version.
 
 Replicas of one shared store (`VersionStore.shared`): a run trains only while it holds the
 skill's training lease (`VersionStore.try_lock_training`, a PostgreSQL advisory lock that
@@ -57,14 +54,7 @@ from .spec import SkillSpec, check_priority
 from .training import TrainingCancelled, TrainingStatus, new_run_id
 from .versions import ModelVersion
 
-__all__ = [
-    "DEFAULT_JOBS",
-    "TRAINING_THREAD",
-    "Retrainer",
-    "check_jobs",
-    "first_training_order",
-    "training_cost",
-]
+__all__ = ["DEFAULT_JOBS", "TRAINING_THREAD", "Retrainer", "check_jobs"]
 
 log = logging.getLogger(__name__)
 
@@ -90,32 +80,6 @@ class _Request:
     run: str
     newest: int = 0
     last_demo: int = 0
-
-
-def training_cost(spec: SkillSpec) -> float:
-    """A rough measure of how long a skill's training takes, to order first trainings.
-
-    Demonstrations × steps × frames × training runs (`restarts`): the size of a flow
-    epoch, which is most of a SALaT training. On the shipped skills it orders them as their
-    trainings take (docs/benchmarks.md, "Time to ready").
-    """
-    tr = spec.training
-    n_demos = tr.n_demos if tr.n_demos is not None else tr.synthetic_queries
-    runs = getattr(spec.model.config(), "restarts", 1)
-    return float(n_demos * spec.n_steps * len(spec.frames) * runs)
-
-
-def first_training_order(costs: dict[str, float], jobs: int) -> list[str]:
-    """The order in which to queue skills' trainings on `jobs` slots, given their costs.
-
-    The `jobs - 1` costliest start at once, each on a slot of its own; the last slot works
-    through the others cheapest first. So quick skills are ready early, and the long
-    trainings, started first, do not end last.
-    """
-    by_cost = sorted(costs, key=lambda name: (costs[name], name))
-    n_first = min(jobs - 1, len(by_cost))
-    first = by_cost[len(by_cost) - n_first :][::-1]
-    return first + by_cost[: len(by_cost) - n_first]
 
 
 def check_jobs(jobs: object) -> int:
@@ -183,24 +147,14 @@ class Retrainer:
             train_untrained: Also queue skills with no version that have source
                 demonstrations (the first training of shipped skills).
         """
-        self.queue_due(untrained=train_untrained)
+        for name in self.library.names:
+            reason = self.due(name, untrained=train_untrained)
+            if reason:
+                self.request(name, reason)
         for i in range(self.jobs):
             name = TRAINING_THREAD if i == 0 else f"{TRAINING_THREAD}-{i}"
             self._threads.append(threading.Thread(target=self._run, name=name, daemon=True))
             self._threads[-1].start()
-
-    def queue_due(self, *, untrained: bool = False) -> list[str]:
-        """Queue every skill the policy says is due (`due`), in `first_training_order`.
-
-        Returns:
-            The skills queued, in their order.
-        """
-        due = {name: self.due(name, untrained=untrained) for name in self.library.names}
-        costs = {name: training_cost(self.library.spec(name)) for name, why in due.items() if why}
-        order = first_training_order(costs, self.jobs)
-        for name in order:
-            self.request(name, due[name])
-        return order
 
     def close(self, timeout: float = 0.5) -> None:
         """Stop: the runs in progress are cancelled (`SkillLibrary.close` ends them)."""

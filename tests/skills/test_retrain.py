@@ -24,8 +24,8 @@ from salat_service.core.demos import Demonstration
 from salat_service.errors import ConfigError, InputError
 from salat_service.network.server import ServeOptions
 from salat_service.skills.library import SkillLibrary, defined_specs
-from salat_service.skills.retrain import DEFAULT_JOBS, Retrainer, first_training_order
-from salat_service.skills.spec import SkillSpec, load_skills
+from salat_service.skills.retrain import DEFAULT_JOBS, Retrainer
+from salat_service.skills.spec import SkillSpec
 from salat_service.store.sqlite import DemoStore
 
 TELEOP = {
@@ -298,22 +298,6 @@ def test_a_run_whose_source_cannot_be_read_reports_failed_not_queued(tmp_path: P
             retrainer.close()
     status = library.status("line")
     assert status.run == run and "no synthetic demonstrator 'nowhere'" in status.error
-
-
-def test_first_trainings_start_the_costliest_beside_the_cheapest(tmp_path: Path) -> None:
-    library = SkillLibrary(load_skills(), tmp_path)  # the shipped skills, none trained
-    with DemoStore(tmp_path) as store:
-        two = Retrainer(library, store, spawn=False, jobs=2).queue_due(untrained=True)
-        assert all(library.status(n).state == "queued" for n in two)
-        one = Retrainer(library, store, spawn=False, jobs=1).queue_due(untrained=True)
-        assert Retrainer(library, store, spawn=False).queue_due() == []  # nothing due then
-    # The tunnel trains longest (docs/benchmarks.md): on a slot of its own from the start.
-    assert two == ["docker_obstacle_tunnel", "docker", "docker_obstacle", "profile_transfer"]
-    assert one == ["docker", "docker_obstacle", "profile_transfer", "docker_obstacle_tunnel"]
-    costs = {"a": 1.0, "b": 5.0, "c": 3.0, "d": 4.0}
-    assert first_training_order(costs, 3) == ["b", "d", "a", "c"]
-    assert first_training_order(costs, 9) == ["b", "d", "c", "a"]
-    assert first_training_order({}, 2) == []
 
 
 @pytest.mark.parametrize("jobs", [0, -1, 1.5, True, "2"])
