@@ -57,8 +57,12 @@ class Cell:
 
 def write_tpgmm_docker(skills: Path) -> None:
     """The shipped docker skill with a TP-GMM model and no retraining by policy."""
-    text = re.sub(r'(\[model\]\s*\nkind\s*=\s*)"salat"', r'\1"tpgmm"', SHIPPED.read_text())
-    assert 'kind = "tpgmm"' in text
+    # The shipped settings are SALaT's: TP-GMM keeps only the seed.
+    model = '[model]\nkind = "tpgmm"\n\n[model.settings]\nseed = 0\n\n'
+    text, n = re.subn(
+        r"\[model\]\n.*?(?=^\[training\])", model, SHIPPED.read_text(), flags=re.S | re.M
+    )
+    assert n == 1
     text = text.replace("[training]\n", "[training]\nretrain_every = 1000\n", 1)
     (skills / "docker").mkdir(parents=True)
     (skills / "docker" / "skill.toml").write_text(text)
