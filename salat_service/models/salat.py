@@ -28,6 +28,7 @@ from .training import (
     load_module_arrays,
     module_arrays,
     run_axes,
+    stack_buffers,
     stack_runs,
     torch_session,
     train,
@@ -97,11 +98,17 @@ class SALaT(SALiT):
         with torch.no_grad():
             for run in runs:
                 run.flow_.set_standardisation(y)
-        flow = stack_runs([run.flow_ for run in runs], RecurrentRealNVP.group_axes)
+        axes = RecurrentRealNVP.group_axes
+        flow = stack_runs([run.flow_ for run in runs], axes)
         y_runs = y.repeat(1, len(runs), 1, 1)
 
         def loss() -> torch.Tensor:
-            return _flow_nll(flow, prior, y_runs, len(runs))[0]
+            return _flow_nll(flow, prior, y_runs, y_runs.shape[1] // y.shape[1])[0]
+
+        def narrow(batch: list[int]) -> None:  # the runs still training, see `train`
+            nonlocal y_runs
+            stack_buffers(flow, [runs[r].flow_ for r in batch], axes)
+            y_runs = y.repeat(1, len(batch), 1, 1)
 
         train(
             list(flow.parameters()),
@@ -112,9 +119,10 @@ class SALaT(SALiT):
             tol=cfg.tol,
             stage="flow",
             progress=progress,
-            run_axes=run_axes(flow, RecurrentRealNVP.group_axes),
+            run_axes=run_axes(flow, axes),
+            narrow=narrow if cfg.drop_stopped_runs else None,
         )
-        unstack_runs(flow, [run.flow_ for run in runs], RecurrentRealNVP.group_axes)
+        unstack_runs(flow, [run.flow_ for run in runs], axes)
         return [(run._decode_mean_latent(y), run.latent_mean_) for run in runs]
 
     def _decode_mean_latent(self, y: torch.Tensor) -> np.ndarray:

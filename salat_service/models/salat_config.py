@@ -244,6 +244,13 @@ class SALaTConfig(SALiTConfig):
         joint_temperature: Temperature of that soft minimum, in units of the unit-free
             reproduction cost (a demonstration's cost is about 0.005–0.05): small values
             follow the best reproduced demonstrations, large ones all of them.
+        drop_stopped_runs: In the flow stage, take a run that has stopped out of the
+            batch (`training.train`'s `narrow`), so that the epochs after cost only the
+            runs still training; `False` keeps it in the batch until the last stops.
+            It moves the models by float rounding only. Docker trained in 13.8 s instead
+            of 14.2–17.0 and profile_transfer in 37.9 s instead of 41.1–44.0 at the same
+            success; the tunnel lost best-of-16 (0.69 against 0.75) and keeps it off
+            (docs/benchmarks.md, "A stopped run leaves the batch").
     """
 
     flow_blocks: int = 1
@@ -261,9 +268,14 @@ class SALaTConfig(SALiTConfig):
     joint_lr: float = 3e-3
     joint_temperature: float = 0.002
     restarts: int = 3
+    drop_stopped_runs: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        _require(
+            isinstance(self.drop_stopped_runs, bool),
+            f"drop_stopped_runs must be true or false, got {self.drop_stopped_runs!r}",
+        )
         for name in ("flow_blocks", "flow_hidden", "flow_epochs"):
             value = getattr(self, name)
             _require(

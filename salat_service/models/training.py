@@ -30,6 +30,7 @@ __all__ = [
     "module_arrays",
     "restart_seed",
     "run_axes",
+    "stack_buffers",
     "stack_runs",
     "tagged_progress",
     "torch_dtype",
@@ -103,6 +104,7 @@ def train(
     stage: str,
     progress: ProgressCallback,
     run_axes: list[int] | None = None,
+    narrow: Callable[[list[int]], None] | None = None,
 ) -> np.ndarray:
     """Full-batch Adam with cosine decay and early stopping, for R runs at once.
 
@@ -111,6 +113,14 @@ def train(
     stops on its own loss: once it stops, its weights are put back as they were at that
     epoch when the stage ends, and its loss no longer reaches the gradient, so each run
     ends as it would have trained alone. The stage ends when every run has stopped.
+
+    With `narrow`, a stopped run also leaves the batch, so that the epochs after cost
+    only the runs still training: the weights (and Adam's moments) keep only their
+    parts, and `narrow(runs)` is called with the runs now in the batch, in order, so
+    that `loss_fn` computes their losses only (its buffers and inputs narrowed alike).
+    When the stage ends the weights hold every run again and `narrow(range(R))` is
+    called. The float rounding of a batched product can depend on the batch's size, so
+    this moves the models by rounding, not by what they learn.
 
     Args:
         parameters: The weights to train.
@@ -125,6 +135,7 @@ def train(
         progress: Called every `max(1, epochs // 100)` epochs and at the last one, with
             the mean loss of the runs still training.
         run_axes: The runs' axis of each parameter; `None` for one run.
+        narrow: Called with the runs left in the batch when runs stop (see above).
 
     Returns:
         `(R,)` each run's loss at its last epoch.
@@ -139,6 +150,7 @@ def train(
     since: list[int] = []
     kept: dict[int, list[torch.Tensor]] = {}  # stopped run → its weights at that epoch
     final: list[float] = []
+    batch: list[int] = []  # the runs whose parts the weights hold, in order
     mask: torch.Tensor | None = None
     for step, rate in enumerate(_cosine_rates(lr, epochs), start=1):
         opt.zero_grad()
@@ -147,37 +159,82 @@ def train(
         if step == 1:
             n = len(values)
             best, since, final = [math.inf] * n, [0] * n, [math.nan] * n
-            mask = torch.ones(n, dtype=losses.dtype)
-        active = [r for r in range(len(values)) if r not in kept]
+            batch, mask = list(range(n)), torch.ones(n, dtype=losses.dtype)
+        loss_of = dict(zip(batch, values, strict=True))
+        active = [r for r in batch if r not in kept]
         for r in active:
-            if not math.isfinite(values[r]):
+            if not math.isfinite(loss_of[r]):
                 raise InputError(
-                    f"{stage} training diverged at epoch {step} (loss {values[r]}); "
+                    f"{stage} training diverged at epoch {step} (loss {loss_of[r]}); "
                     "check the demonstrations or lower the learning rate"
                 )
         (losses * mask).sum().backward()
         opt.step(rate)
         stopped = []
         for r in active:
-            final[r] = values[r]
-            if step == 1 or values[r] < best[r] - tol * max(1.0, abs(best[r])):
-                best[r], since[r] = values[r], 0
+            final[r] = loss_of[r]
+            if step == 1 or loss_of[r] < best[r] - tol * max(1.0, abs(best[r])):
+                best[r], since[r] = loss_of[r], 0
             else:
                 since[r] += 1
             if since[r] >= patience:
                 stopped.append(r)
         done = len(stopped) == len(active) or step == epochs
         for r in [] if done else stopped:  # the last runs to stop end the stage as they are
-            kept[r] = [_run_part(p, axis, r, len(values)).clone() for p, axis in pairs]
-            mask[r] = 0.0
+            kept[r] = [_run_part(p, axis, batch.index(r), len(batch)).clone() for p, axis in pairs]
+            mask[batch.index(r)] = 0.0
         if step % every == 0 or done:
-            progress(Progress(stage, step, epochs, float(np.mean([values[r] for r in active]))))
+            progress(Progress(stage, step, epochs, float(np.mean([loss_of[r] for r in active]))))
         if done:
             break
-    for r, weights in kept.items():
-        for (p, axis), w in zip(pairs, weights, strict=True):
-            _run_part(p, axis, r, len(final)).copy_(w)
+        if narrow is not None and stopped:
+            # The last graph holds the weights' gradient accumulators, which know their
+            # old shapes: drop it before the weights change shape.
+            del losses
+            batch = _narrowed(pairs, opt, batch, [r for r in batch if r not in kept])
+            mask = torch.ones(len(batch), dtype=mask.dtype)
+            narrow(list(batch))
+    _put_back(pairs, kept, batch, len(final))
+    if narrow is not None and len(batch) < len(final):
+        narrow(list(range(len(final))))
     return np.array(final)
+
+
+def _narrowed(
+    pairs: list[tuple[torch.nn.Parameter, int]], opt: _Adam, batch: list[int], keep: list[int]
+) -> list[int]:
+    """Keep only the parts of `keep`'s runs in the weights and Adam's moments; `keep`."""
+    parts = [batch.index(r) for r in keep]
+
+    def only(t: torch.Tensor, axis: int) -> torch.Tensor:
+        chunks = t.detach().chunk(len(batch), dim=axis)
+        return torch.cat([chunks[i] for i in parts], dim=axis)
+
+    for i, (p, axis) in enumerate(pairs):
+        p.data = only(p, axis)
+        opt.exp_avg[i] = only(opt.exp_avg[i], axis)
+        opt.exp_avg_sq[i] = only(opt.exp_avg_sq[i], axis)
+    return keep
+
+
+def _put_back(
+    pairs: list[tuple[torch.nn.Parameter, int]],
+    kept: dict[int, list[torch.Tensor]],
+    batch: list[int],
+    runs: int,
+) -> None:
+    """Every run's weights side by side again: the stopped runs' as they stopped."""
+    with torch.no_grad():
+        for i, (p, axis) in enumerate(pairs):
+            if len(batch) == runs:  # nobody left the batch: write the stopped runs in place
+                for r, weights in kept.items():
+                    _run_part(p, axis, r, runs).copy_(weights[i])
+                continue
+            current = p.detach().chunk(len(batch), dim=axis)
+            p.data = torch.cat(
+                [kept[r][i] if r in kept else current[batch.index(r)] for r in range(runs)],
+                dim=axis,
+            )
 
 
 class _Adam:
@@ -266,10 +323,17 @@ def stack_runs(
     for name, _ in list(stacked.named_parameters()):
         whole = torch.cat([m.get_parameter(name) for m in modules], dim=group_axes[_leaf(name)])
         _owner(stacked, name).register_parameter(_leaf(name), torch.nn.Parameter(whole.detach()))
+    stack_buffers(stacked, modules, group_axes)
+    return stacked
+
+
+def stack_buffers(
+    stacked: torch.nn.Module, modules: Sequence[torch.nn.Module], group_axes: Mapping[str, int]
+) -> None:
+    """Set the buffers of a `stack_runs` module to those of `modules`, side by side."""
     for name, _ in list(stacked.named_buffers()):
         whole = torch.cat([m.get_buffer(name) for m in modules], dim=group_axes[_leaf(name)])
         _owner(stacked, name).register_buffer(_leaf(name), whole)
-    return stacked
 
 
 def unstack_runs(

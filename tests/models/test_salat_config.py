@@ -30,6 +30,7 @@ from salat_service.models.salat_config import SALaTConfig, SALiTConfig
         ("joint_epochs", -1, "joint_epochs must be a non-negative integer"),
         ("joint_temperature", 0.0, "joint_temperature must be a positive number"),
         ("time_alignment", "fast", "dtw, none"),
+        ("drop_stopped_runs", 1, "drop_stopped_runs must be true or false"),
     ],
 )
 def test_bad_config_lists_the_valid_choices(field: str, value: object, message: str) -> None:

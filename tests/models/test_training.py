@@ -143,6 +143,34 @@ def test_runs_trained_together_end_as_each_alone() -> None:
     assert events[-1].step > 6  # run 0 went on after run 1 stopped at epoch 6
 
 
+def test_a_stopped_run_leaves_the_batch_and_each_run_ends_as_alone() -> None:
+    # Three runs; the middle one starts at its optimum and stops first, then leaves the
+    # batch: the loss is computed for the other two only, and Adam goes on with their
+    # moments. Every run ends bit for bit as it trains alone (the problem is elementwise).
+    start = torch.tensor([[3.0, -2.0], [1.0, 1.0], [-4.0, 5.0]])
+    target = torch.ones(3, 2)
+    settings = {"epochs": 300, "lr": 0.1, "patience": 5, "tol": 1e-3, "stage": "toy"}
+    w = torch.nn.Parameter(start.clone())
+    rows = [0, 1, 2]  # the runs the weights hold, as `narrow` says
+    sizes: list[int] = []
+
+    def loss() -> torch.Tensor:
+        sizes.append(len(w))
+        return (w - target[rows]).pow(2).sum(dim=-1)
+
+    def narrow(batch: list[int]) -> None:
+        rows[:] = batch
+
+    final = train([w], loss, progress=lambda _: None, run_axes=[0], narrow=narrow, **settings)
+    assert sizes[0] == 3 and sizes[-1] < 3 and sizes == sorted(sizes, reverse=True)
+    assert rows == [0, 1, 2] and w.shape == (3, 2)  # every run again at the end
+    for r in range(3):
+        w_r, loss_r = _quadratic_runs(start[r : r + 1], target[r : r + 1])
+        alone = train([w_r], loss_r, progress=lambda _: None, **settings)
+        torch.testing.assert_close(w.detach()[r], w_r.detach()[0], atol=0.0, rtol=0.0)
+        assert final[r] == alone[0]
+
+
 def test_stacked_runs_train_their_own_weights() -> None:
     torch.manual_seed(0)
     nets = [torch.nn.Linear(3, 2) for _ in range(2)]
