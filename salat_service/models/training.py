@@ -191,8 +191,9 @@ def train(
             # The last graph holds the weights' gradient accumulators, which know their
             # old shapes: drop it before the weights change shape.
             del losses
-            batch = _narrowed(pairs, opt, batch, [r for r in batch if r not in kept])
-            mask = torch.ones(len(batch), dtype=mask.dtype)
+            keep = [r for r in batch if r not in kept]
+            _narrow_weights(pairs, opt, batch, keep)
+            batch, mask = keep, torch.ones(len(keep), dtype=mask.dtype)
             narrow(list(batch))
     _put_back(pairs, kept, batch, len(final))
     if narrow is not None and len(batch) < len(final):
@@ -200,21 +201,18 @@ def train(
     return np.array(final)
 
 
-def _narrowed(
+def _narrow_weights(
     pairs: list[tuple[torch.nn.Parameter, int]], opt: _Adam, batch: list[int], keep: list[int]
-) -> list[int]:
-    """Keep only the parts of `keep`'s runs in the weights and Adam's moments; `keep`."""
-    parts = [batch.index(r) for r in keep]
+) -> None:
+    """Keep only the parts of `keep`'s runs in the weights and Adam's moments."""
 
     def only(t: torch.Tensor, axis: int) -> torch.Tensor:
-        chunks = t.detach().chunk(len(batch), dim=axis)
-        return torch.cat([chunks[i] for i in parts], dim=axis)
+        return torch.cat([_run_part(t, axis, batch.index(r), len(batch)) for r in keep], axis)
 
     for i, (p, axis) in enumerate(pairs):
         p.data = only(p, axis)
         opt.exp_avg[i] = only(opt.exp_avg[i], axis)
         opt.exp_avg_sq[i] = only(opt.exp_avg_sq[i], axis)
-    return keep
 
 
 def _put_back(
@@ -224,17 +222,14 @@ def _put_back(
     runs: int,
 ) -> None:
     """Every run's weights side by side again: the stopped runs' as they stopped."""
-    with torch.no_grad():
-        for i, (p, axis) in enumerate(pairs):
-            if len(batch) == runs:  # nobody left the batch: write the stopped runs in place
-                for r, weights in kept.items():
-                    _run_part(p, axis, r, runs).copy_(weights[i])
-                continue
-            current = p.detach().chunk(len(batch), dim=axis)
-            p.data = torch.cat(
-                [kept[r][i] if r in kept else current[batch.index(r)] for r in range(runs)],
-                dim=axis,
-            )
+    for i, (p, axis) in enumerate(pairs):
+        p.data = torch.cat(
+            [
+                kept[r][i] if r in kept else _run_part(p, axis, batch.index(r), len(batch))
+                for r in range(runs)
+            ],
+            dim=axis,
+        )
 
 
 class _Adam:
