@@ -208,6 +208,13 @@ class SALaTConfig(SALiTConfig):
     0.50 ± 0.02 and tunnel 0.13 ± 0.09 over seeds 0–2 (README).
 
     Attributes:
+        attention_epochs: SALiT's, with a default of 300 instead of 1500: after the flows,
+            the attention's loss settles within a few hundred epochs, and generation
+            hands over between frames at the same steps whether it stops there or runs on
+            to its patience (most of 1500). `salat bench docker` (each experiment) and
+            `salat bench profile` wrote the same trajectory files with 300 as with 1500 on
+            seeds 0–2 and 9–11, bar one verified answer of profile_transfer's seed 10
+            (docs/benchmarks.md, "Shorter attention stages").
         flow_blocks: Coupling blocks per frame's flow (the paper: 1).
         flow_hidden: GRU units per direction of each s/t network.
         flow_epochs: Most full-batch epochs of flow training.
@@ -253,6 +260,7 @@ class SALaTConfig(SALiTConfig):
             (docs/benchmarks.md, "A stopped run leaves the batch").
     """
 
+    attention_epochs: int = 300
     flow_blocks: int = 1
     flow_hidden: int = 20
     flow_epochs: int = 3000
