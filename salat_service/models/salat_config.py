@@ -213,7 +213,8 @@ class SALaTConfig(SALiTConfig):
             hands over between frames at the same steps whether it stops there or runs on
             to its patience (most of 1500). `salat bench docker` (each experiment) and
             `salat bench profile` wrote the same trajectory files with 300 as with 1500 on
-            seeds 0–2 and 9–11, bar one verified answer of profile_transfer's seed 10
+            seeds 0–2 and 9–11, bar one verified answer of profile_transfer's seed 10 and
+            the tunnel's seeds 9 and 11, whose success moved by −0.02 to +0.08
             (docs/benchmarks.md, "Shorter attention stages").
         flow_blocks: Coupling blocks per frame's flow (the paper: 1).
         flow_hidden: GRU units per direction of each s/t network.
