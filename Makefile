@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml constraints.txt
 		-c constraints.txt -e '.[test,plot,console]'
 	touch $(STAMP)
 
-.PHONY: setup run test lint format bench
+.PHONY: setup run test lint format bench screenshots
 setup: $(STAMP)
 
 # Options for the server: make run ARGS="--data-dir /tmp/salat --no-train". `exec` makes the
@@ -37,10 +37,17 @@ run: $(STAMP)
 # Test files run on TEST_JOBS worker processes (pytest-xdist), each file on one worker, so
 # that a file's module-scoped servers start once; TEST_JOBS=0 runs them in this process.
 TEST_JOBS ?= 2
-test: $(STAMP)
+test: lint
+	$(BIN)/python -m pytest -n $(TEST_JOBS) --dist loadfile
+
+# The console's screenshots in docs/img, taken by its browser tests (a test run writes them
+# to a temporary folder instead).
+screenshots: $(STAMP)
+	SALAT_SCREENSHOTS=$(CURDIR)/docs/img $(BIN)/python -m pytest tests/console/test_console.py
+
+lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -n $(TEST_JOBS) --dist loadfile
 
 format: $(STAMP)
 	$(BIN)/ruff check --fix .

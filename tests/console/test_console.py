@@ -5,11 +5,14 @@ skill, which it trains at start), `salat console` as a Zenoh client of it, and
 `salat teleop-sim` streaming a demonstration; the browser is Debian's Chromium driven by
 Playwright. The tests run in file order on one server: train (version 2), stream (one
 stored demonstration), delete it, then the playground and its 3D view. Each page's
-screenshot is written to docs/img/console-*.png.
+screenshot goes to a temporary folder, or to `$SALAT_SCREENSHOTS` where set:
+`make screenshots` renews docs/img/console-*.png that way, so that a test run leaves the
+checkout as it found it.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -33,7 +36,6 @@ ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
     "--disable-component-update", "--no-first-run",
 ]  # fmt: skip
-IMG = Path(__file__).resolve().parents[2] / "docs" / "img"
 SHIPPED = Path(__file__).resolve().parents[2] / "skills" / "docker" / "skill.toml"
 WAIT = 60_000  # [ms] for page conditions: generous, the machine may be busy
 PASSWORD = "console-test-password"
@@ -140,10 +142,21 @@ def page(browser: object) -> Iterator[object]:
     assert errors == [], errors  # no script error on any page
 
 
-def shot(page: object, name: str) -> None:
-    IMG.mkdir(parents=True, exist_ok=True)
+@pytest.fixture(scope="module")
+def shots(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Where the pages' screenshots go: `$SALAT_SCREENSHOTS`, else a temporary folder."""
+    where = os.environ.get("SALAT_SCREENSHOTS")
+    if not where:
+        return tmp_path_factory.mktemp("screenshots")
+    Path(where).mkdir(parents=True, exist_ok=True)
+    return Path(where)
+
+
+def shot(page: object, shots: Path, name: str) -> None:
     # The viewport only: a full-page shot resizes the page and redraws the 3D view.
-    page.screenshot(path=str(IMG / f"console-{name}.png"))  # type: ignore[attr-defined]
+    path = shots / f"console-{name}.png"
+    page.screenshot(path=str(path))  # type: ignore[attr-defined]
+    assert path.read_bytes().startswith(b"\x89PNG"), path
 
 
 def confirm(page: object) -> None:
@@ -167,7 +180,9 @@ def test_the_skills_page_lists_the_skill_with_its_state_and_version(cell: Cell, 
     page.wait_for_selector("#link-status[data-state=live]")  # the event stream is open
 
 
-def test_train_shows_the_progress_moving_and_then_the_new_version(cell: Cell, page) -> None:
+def test_train_shows_the_progress_moving_and_then_the_new_version(
+    cell: Cell, page, shots: Path
+) -> None:
     page.goto(cell.url)
     card = "article.skill[data-skill=docker]"
     page.wait_for_selector(f"{card}[data-state=ready]")
@@ -182,11 +197,13 @@ def test_train_shows_the_progress_moving_and_then_the_new_version(cell: Cell, pa
     status = page.inner_text(f"{card} table.history tr[data-version='2'] .status")
     assert status == "current" or status.startswith("kept aside: "), status
     assert page.get_attribute(card, "data-version") == ("2" if status == "current" else "1")
-    shot(page, "skills")
+    shot(page, shots, "skills")
 
 
 # ---------------------------------------------------------------------------- capture, demos
-def test_a_teleop_session_appears_live_then_in_the_demonstrations_table(cell: Cell, page) -> None:
+def test_a_teleop_session_appears_live_then_in_the_demonstrations_table(
+    cell: Cell, page, shots: Path
+) -> None:
     page.goto(cell.url + "#capture")
     page.wait_for_selector("#link-status[data-state=live]")
     sim = [sys.executable, "-c", CLI, "teleop-sim", "docker", "--connect", cell.endpoint]
@@ -205,7 +222,7 @@ def test_a_teleop_session_appears_live_then_in_the_demonstrations_table(cell: Ce
             arg=[session, first],
         )  # the counts move while the station streams
         assert "alice" in page.inner_text(f"#capture-open tr[data-session='{session}']")
-        shot(page, "capture")
+        shot(page, shots, "capture")
         outcome = page.wait_for_selector(f"#capture-outcomes tr[data-session='{session}']")
         assert outcome.get_attribute("data-status") == "accepted"
         assert page.query_selector(f"#capture-open tr[data-session='{session}']") is None
@@ -224,7 +241,7 @@ def test_a_teleop_session_appears_live_then_in_the_demonstrations_table(cell: Ce
     assert page.locator("#demos-plot polyline.demo").count() == 1
     assert page.locator("#demos-plot .shape").count() >= 2
     assert page.locator("#demos-plot g.frame").count() == 2
-    shot(page, "demos")
+    shot(page, shots, "demos")
 
 
 def test_deleting_a_demonstration_asks_first(cell: Cell, page) -> None:
@@ -249,7 +266,7 @@ def _answers(page) -> int:
     return int(page.get_attribute("#view-playground", "data-answers"))
 
 
-def test_the_playground_answers_a_query_and_draws_it(cell: Cell, page) -> None:
+def test_the_playground_answers_a_query_and_draws_it(cell: Cell, page, shots: Path) -> None:
     page.goto(cell.url + "#playground")
     page.wait_for_function("Number(document.getElementById('view-playground').dataset.answers) > 0")
     path = page.locator("#pg-scene polyline.trajectory")
@@ -277,10 +294,10 @@ def test_the_playground_answers_a_query_and_draws_it(cell: Cell, page) -> None:
     after = page.locator("#pg-scene polyline.trajectory").get_attribute("points").split()
     end = [float(v) for v in after[-1].split(",")]
     assert abs(end[0] - goal_x) < 2.0 and after[-1] != before[-1]
-    shot(page, "playground")
+    shot(page, shots, "playground")
 
 
-def test_the_robot_follows_the_joint_trajectory_in_3d(cell: Cell, page) -> None:
+def test_the_robot_follows_the_joint_trajectory_in_3d(cell: Cell, page, shots: Path) -> None:
     meshes: list[str] = []
     page.on(
         "response",
@@ -310,12 +327,16 @@ def test_the_robot_follows_the_joint_trajectory_in_3d(cell: Cell, page) -> None:
     page.dispatch_event("#robot-scrub", "input")
     page.wait_for_function(f"document.querySelector('{view}').dataset.frame === '0'")
     assert page.get_attribute(view, "data-last-mesh") == start
-    shot(page, "robot")
+    shot(page, shots, "robot")
 
 
 # ---------------------------------------------------------------------------- login
 def test_any_address_but_127_0_0_1_requires_a_login(
-    cell: Cell, page, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+    cell: Cell,
+    page,
+    shots: Path,
+    capsys: pytest.CaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     listen = f"127.0.0.2:{free_port()}"
     monkeypatch.delenv("SALAT_CONSOLE_PASSWORD", raising=False)
@@ -338,7 +359,7 @@ def test_any_address_but_127_0_0_1_requires_a_login(
         page.fill("#password", "wrong-password")
         page.click("button[type=submit]")
         page.wait_for_selector("#login-error:not([hidden])")
-        shot(page, "login")
+        shot(page, shots, "login")
         page.fill("#password", PASSWORD)
         page.click("button[type=submit]")
         page.wait_for_selector("article.skill[data-skill=docker]")
