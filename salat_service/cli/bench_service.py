@@ -12,7 +12,10 @@ queryable in a third (spawned) process, answering from its callback a request an
 of the planar mean's sizes, against the planar mean through the server, `--rounds` rounds
 of `--n` queries each, alternating; each is reported as the median of the rounds' p50s.
 Between them, the same request sent to the server as bytes packed once, its reply's
-bytes not decoded ("bytes only"): the server's part without the client's.
+bytes not decoded ("bytes only"): the server's part without the client's. Last, where a
+round trip goes: each phase of the echo's and of the planar mean's queries timed apart
+(building and packing the request, sending it, waiting for the reply, of that the
+service's own compute as the reply states it, decoding the reply).
 
 Models come from `--data-dir` when it holds a version of the skill; otherwise the bench
 trains one into a temporary folder with `--kind` (default `tpgmm`, seconds to fit; the
@@ -27,7 +30,7 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,11 +39,11 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..network.config import free_port
-from ..network.wire import ENCODING, GenerateRequest, WireError, pack
+from ..network.wire import ENCODING, GenerateReply, GenerateRequest, WireError, pack, unpack
 from ..skills.sources import training_demos
 from ..skills.training import train_skill
 
-__all__ = ["BenchRow", "format_table", "register", "run_service_bench"]
+__all__ = ["BenchRow", "PhaseRow", "format_table", "register", "run_service_bench"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -60,7 +63,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    rows, notes = run_service_bench(
+    rows, phases, notes = run_service_bench(
         data_dir=args.data_dir,
         kind=args.kind,
         planar=args.planar,
@@ -71,7 +74,7 @@ def _run(args: argparse.Namespace) -> int:
         rounds=args.rounds,
         log=print,
     )
-    print(format_table(rows, notes))
+    print(format_table(rows, notes, phases))
     return 0
 
 
@@ -99,6 +102,75 @@ class BenchRow:
     rate: float
     errors: Mapping[str, int] = field(default_factory=dict)
     rounds: tuple[float, ...] = ()
+
+
+# The phases of one round trip, in the order a query goes through them (`_phased`).
+PHASES = ("request", "send", "wait", "compute", "decode", "whole")
+
+
+@dataclass(frozen=True)
+class PhaseRow:
+    """Where the round trips of one path went.
+
+    Attributes:
+        path: What was asked, and of whom.
+        p50_us: Per phase of `PHASES`, the p50 over the queries [µs]: `request` builds
+            and packs the request, `send` is Zenoh's `get` until it returns, `wait` until
+            the reply arrives, `compute` the service's own part of that wait (the reply's
+            `compute_ms`), `decode` the reply's bytes to a `GenerateReply`, `whole` their
+            sum; a phase the path does not have is absent.
+        beyond_us: p50 of each query's `wait − compute` [µs]: the wait without the
+            service's compute.
+    """
+
+    path: str
+    p50_us: Mapping[str, float]
+    beyond_us: float
+
+
+def _phased(
+    querier: Any,
+    encoding: Any,
+    payload_of: Callable[[int], bytes],
+    decode: Callable[[Any], float | None],
+    n: int,
+) -> tuple[dict[str, float], float]:
+    """Time `n` queries phase by phase: the p50 of each phase and of `wait − compute` [µs].
+
+    `decode` turns the first reply into its answer and returns the service's compute
+    [ms] (`None` for the echo, which has none).
+    """
+    stamps: dict[str, list[float]] = {name: [] for name in PHASES}
+    beyond: list[float] = []
+    clock = time.perf_counter
+    for i in range(n):
+        t0 = clock()
+        payload = payload_of(i)
+        t1 = clock()
+        replies = querier.get(payload=payload, encoding=encoding)
+        t2 = clock()
+        reply = next(iter(replies), None)
+        t3 = clock()
+        if reply is None:
+            raise WireError("no_server", "no answer to a timed query")
+        compute_ms = decode(reply)
+        t4 = clock()
+        for name, seconds in zip(PHASES[:3], (t1 - t0, t2 - t1, t3 - t2), strict=True):
+            stamps[name].append(seconds * 1e6)
+        stamps["decode"].append((t4 - t3) * 1e6)
+        stamps["whole"].append((t4 - t0) * 1e6)
+        if compute_ms is not None:
+            stamps["compute"].append(compute_ms * 1e3)
+            beyond.append((t3 - t2) * 1e6 - compute_ms * 1e3)
+    p50 = {name: float(np.median(v)) for name, v in stamps.items() if v}
+    return p50, float(np.median(beyond)) if beyond else p50["wait"]
+
+
+def _reply_bytes(answer: Any) -> bytes:
+    """A Zenoh reply's payload, or the server's error raised."""
+    if answer.ok is None:
+        raise WireError.from_payload(answer.err.payload.to_bytes())
+    return answer.ok.payload.to_bytes()
 
 
 def _row(case: str, path: str, latencies: list[float], elapsed: float, errors: Counter) -> BenchRow:
@@ -204,8 +276,8 @@ def run_service_bench(
     seconds: float = 3.0,
     rounds: int = 5,
     log: Callable[[str], None] = lambda _: None,
-) -> tuple[list[BenchRow], list[str]]:
-    """Measure; returns the table rows and notes on the models used.
+) -> tuple[list[BenchRow], list[PhaseRow], list[str]]:
+    """Measure; returns the table rows, where the round trips went, and notes on the models.
 
     Args:
         data_dir: Use the versions stored here when there are any.
@@ -308,6 +380,7 @@ def run_service_bench(
                 rows.append(_row(case_planar, "zenoh, 1 client", *_timed(remote_planar, n)))
                 rows.append(_row(case_verified, "zenoh, 1 client", *_timed(remote_verified, n)))
                 rows.append(_row(case_ik, "zenoh, 1 client", *_timed(remote_ik, n_ik)))
+                case_echo = f"raw Zenoh echo ({len(request)} B in, {reply_bytes} B out)"
                 config = session_config(mode="client", connect=[echo_endpoint])
                 with zenoh.open(config) as session:
                     querier = session.declare_querier("bench/echo", timeout=30)
@@ -326,10 +399,23 @@ def run_service_bench(
 
                     def raw_server(_i: int) -> Any:
                         for answer in to_server.get(payload=request, encoding=encoding):
-                            if answer.ok is None:
-                                raise WireError.from_payload(answer.err.payload.to_bytes())
-                            return answer.ok.payload.to_bytes()
+                            return _reply_bytes(answer)
                         raise WireError("no_server", "the server did not answer")
+
+                    def echo_payload(_i: int) -> bytes:
+                        return request
+
+                    def planar_payload(i: int) -> bytes:
+                        return pack(
+                            GenerateRequest(planar_params[i % 64], mode="mean").to_message()
+                        )
+
+                    def echo_reply(answer: Any) -> None:
+                        answer.ok.payload.to_bytes()
+
+                    def planar_reply(answer: Any) -> float:
+                        message = unpack(_reply_bytes(answer), max_bytes=1 << 31)
+                        return GenerateReply.from_message(message).compute_ms
 
                     log(f"raw Zenoh echo against the server, {rounds} rounds ...")
                     _timed(raw_echo, 20), _timed(raw_server, 20)
@@ -338,9 +424,18 @@ def run_service_bench(
                         echoes.append(_timed(raw_echo, n))
                         bytes_only.append(_timed(raw_server, n))
                         served.append(_timed(remote_planar, n))
+                    log("the phases of a round trip ...")
+                    phases = [
+                        PhaseRow(
+                            case_echo, *_phased(querier, encoding, echo_payload, echo_reply, n)
+                        ),
+                        PhaseRow(
+                            f"{case_planar}, mean through the server",
+                            *_phased(to_server, encoding, planar_payload, planar_reply, n),
+                        ),
+                    ]
                     querier.undeclare()
                     to_server.undeclare()
-                case_echo = f"raw Zenoh echo ({len(request)} B in, {reply_bytes} B out)"
                 case_bytes = f"{planar} (T={spec.n_steps}, no IK), bytes only"
                 path_rounds = f"zenoh, 1 client, median of {rounds} rounds"
                 rows.append(_rounds_row(case_echo, path_rounds, echoes))
@@ -354,7 +449,7 @@ def run_service_bench(
                 p.join(10)
                 if p.is_alive():
                     p.kill()
-    return rows, notes
+    return rows, phases, notes
 
 
 def _concurrent(
@@ -397,8 +492,8 @@ def _concurrent(
     return _row(case, f"zenoh, {clients} clients", flat, elapsed, sum(errors, Counter()))
 
 
-def format_table(rows: list[BenchRow], notes: list[str]) -> str:
-    """The markdown table, the added Zenoh latency, and the notes."""
+def format_table(rows: list[BenchRow], notes: list[str], phases: Sequence[PhaseRow] = ()) -> str:
+    """The markdown table, the added Zenoh latency, where round trips went, and the notes."""
     lines = [
         "| case | path | p50 [ms] | p99 [ms] | answers/s | error replies |",
         "| --- | --- | ---: | ---: | ---: | ---: |",
@@ -424,5 +519,32 @@ def format_table(rows: list[BenchRow], notes: list[str]) -> str:
                 + ", ".join(f"{x:.3f}" for x in echo.rounds)
                 + " ms)."
             )
+    lines += _format_phases(phases)
     lines += [f"Models: {note}." for note in notes]
     return "\n".join(lines)
+
+
+def _format_phases(phases: Sequence[PhaseRow]) -> list[str]:
+    """The table of `PhaseRow`s, and what the server and the client add to the echo's."""
+    if not phases:
+        return []
+    lines = [
+        "",
+        "Where a round trip goes (p50 of each phase [µs]):",
+        "",
+        "| path | " + " | ".join(PHASES) + " | wait − compute |",
+        "| --- |" + " ---: |" * (len(PHASES) + 1),
+    ]
+    for p in phases:
+        cells = [f"{p.p50_us[k]:.1f}" if k in p.p50_us else "–" for k in PHASES]
+        lines.append(f"| {p.path} | " + " | ".join(cells) + f" | {p.beyond_us:.1f} |")
+    echo, *served = phases
+    for p in served:
+        own = sum(p.p50_us[k] for k in ("request", "send", "decode"))
+        echo_own = sum(echo.p50_us.get(k, 0.0) for k in ("request", "send", "decode"))
+        lines.append(
+            f"\n{p.path}: the server's side of the wait beyond the service's compute is "
+            f"{p.beyond_us - echo.p50_us['wait']:.1f} µs more than the echo's wait; the "
+            f"client's own steps take {own:.1f} µs against the echo's {echo_own:.1f} µs."
+        )
+    return lines
