@@ -155,8 +155,9 @@ def _phased(
             raise WireError("no_server", "no answer to a timed query")
         compute_ms = decode(reply)
         t4 = clock()
-        for name, seconds in zip(PHASES[:3], (t1 - t0, t2 - t1, t3 - t2), strict=True):
-            stamps[name].append(seconds * 1e6)
+        stamps["request"].append((t1 - t0) * 1e6)
+        stamps["send"].append((t2 - t1) * 1e6)
+        stamps["wait"].append((t3 - t2) * 1e6)
         stamps["decode"].append((t4 - t3) * 1e6)
         stamps["whole"].append((t4 - t0) * 1e6)
         if compute_ms is not None:
